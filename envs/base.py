@@ -1,0 +1,183 @@
+"""The contract every goal-conditioned environment of the harness keeps.
+
+An environment is a gymnasium ``Env`` with a dict observation::
+
+    {"pixels": uint8 (H, W, 3), "proprio": float32 (P,), "goal": uint8 (H, W, 3)}
+
+and, beyond gymnasium, the methods the pipeline needs:
+
+- ``get_state()`` / ``set_state(state)``: the full simulator state as a float64 vector
+  (positions *and* velocities, whatever is needed to continue the simulation exactly);
+- ``probe_state()``: the configuration without velocities (the state probe's target);
+- ``set_goal(state)``: make ``state`` the goal; returns the goal image rendered from it;
+- ``is_success()``: the env's success test against the current goal (checked every step);
+- ``goal_distance()``: a scalar distance to the goal in the env's own units (for results);
+- ``is_hard_goal(start_state, goal_state)``: whether reaching the goal needs the object (or the
+  other room, or a real joint move), so tables can report SR on hard goals;
+- ``noop_action()``: the action that holds still.
+
+``reset(seed=..., options={"state": s, "goal_state": g})`` sets the start and goal states exactly
+(the evaluation protocol uses this); without options it samples both from the env's own
+distribution. ``step`` returns the gymnasium 5-tuple and ``info["success"]``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+Array = np.ndarray
+
+
+@dataclass(frozen=True)
+class EnvSpec:
+    """Static facts about an env, used by datasets, models and reports."""
+
+    name: str
+    """Short CLI name (pusht, tworoom, cube, reacher)."""
+    env_id: str
+    """Namespaced gymnasium id, e.g. ``rwm/PushT-v0``."""
+    action_dim: int
+    proprio_dim: int
+    state_dim: int
+    probe_state_dim: int
+    probe_state_names: tuple[str, ...]
+    max_episode_steps: int
+    """Episode length used by data collection."""
+
+
+class GoalEnv(gym.Env):
+    """Base class: dict observations built from ``render()``, ``proprio()`` and the goal image."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+    spec_info: EnvSpec
+
+    def __init__(self, resolution: int = 64, render_mode: str | None = "rgb_array"):
+        self.resolution = int(resolution)
+        self.render_mode = render_mode
+        self._goal_state: Array | None = None
+        self._goal_image = np.zeros((self.resolution, self.resolution, 3), np.uint8)
+        si = self.spec_info
+        img = gym.spaces.Box(0, 255, (self.resolution, self.resolution, 3), np.uint8)
+        self.observation_space = gym.spaces.Dict(
+            {
+                "pixels": img,
+                "proprio": gym.spaces.Box(-np.inf, np.inf, (si.proprio_dim,), np.float32),
+                "goal": img,
+            }
+        )
+
+    # --- to implement -------------------------------------------------------------------------
+    def get_state(self) -> Array:
+        raise NotImplementedError
+
+    def set_state(self, state: Array) -> None:
+        raise NotImplementedError
+
+    def probe_state(self) -> Array:
+        raise NotImplementedError
+
+    def proprio(self) -> Array:
+        raise NotImplementedError
+
+    def render(self) -> Array:
+        raise NotImplementedError
+
+    def is_success(self) -> bool:
+        raise NotImplementedError
+
+    def goal_distance(self) -> float:
+        raise NotImplementedError
+
+    def is_hard_goal(self, start_state: Array, goal_state: Array) -> bool:
+        raise NotImplementedError
+
+    def noop_action(self) -> Array:
+        return np.zeros(self.action_space.shape, np.float32)
+
+    def _sample_start_and_goal(self) -> tuple[Array, Array]:
+        """States for a plain ``reset()`` (no options): the env's own start/goal distribution."""
+        raise NotImplementedError
+
+    def _apply_action(self, action: Array) -> None:
+        """Advance the simulator by one env step."""
+        raise NotImplementedError
+
+    # --- shared machinery ---------------------------------------------------------------------
+    def set_goal(self, goal_state: Array) -> Array:
+        """Make ``goal_state`` the goal and return its image (the current state is restored)."""
+        current = self.get_state()
+        self.set_state(np.asarray(goal_state, np.float64))
+        self._goal_image = self.render().copy()
+        self._goal_probe = self.probe_state().copy()
+        self._goal_state = np.asarray(goal_state, np.float64).copy()
+        self.set_state(current)
+        return self._goal_image
+
+    @property
+    def goal_state(self) -> Array | None:
+        return self._goal_state
+
+    @property
+    def goal_image(self) -> Array:
+        return self._goal_image
+
+    def _obs(self) -> dict[str, Array]:
+        return {
+            "pixels": self.render(),
+            "proprio": self.proprio().astype(np.float32),
+            "goal": self._goal_image.copy(),
+        }
+
+    def _info(self) -> dict[str, Any]:
+        ok = self._goal_state is not None and bool(self.is_success())
+        return {"success": ok, "state": self.get_state().copy()}
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        options = options or {}
+        if "state" in options:
+            start = np.asarray(options["state"], np.float64)
+            goal = options.get("goal_state")
+            if goal is None:
+                goal = start
+        else:
+            start, goal = self._sample_start_and_goal()
+            if "goal_state" in options:
+                goal = options["goal_state"]
+        self.set_state(start)
+        self.set_goal(goal)
+        return self._obs(), self._info()
+
+    def step(self, action):
+        action = np.clip(np.asarray(action, np.float32), self.action_space.low, self.action_space.high)
+        self._apply_action(action)
+        info = self._info()
+        reward = float(info["success"])
+        return self._obs(), reward, bool(info["success"]), False, info
+
+
+class CollectPolicy:
+    """A data-collection policy. ``reset`` is called after each ``env.reset``; ``__call__`` once
+    per env step. All randomness comes from the ``rng`` passed in (determinism under a seed)."""
+
+    name = "policy"
+
+    def reset(self, env: GoalEnv, rng: np.random.Generator) -> None:  # noqa: B027
+        pass
+
+    def __call__(self, env: GoalEnv, rng: np.random.Generator) -> Array:
+        raise NotImplementedError
+
+
+class RandomPolicy(CollectPolicy):
+    """Uniform actions in the env's action box."""
+
+    name = "random"
+
+    def __call__(self, env: GoalEnv, rng: np.random.Generator) -> Array:
+        lo, hi = env.action_space.low, env.action_space.high
+        return rng.uniform(lo, hi).astype(np.float32)

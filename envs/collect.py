@@ -1,0 +1,163 @@
+"""Parallel, resumable, deterministic data collection.
+
+Episode ``e`` is seeded from ``(seed, e)`` alone, so the data are identical whatever the number of
+workers. Shards are written into ``<dataset>.partial/`` one by one (each atomically); the folder is
+renamed to its final name only after the manifest is written, so an interrupted collection never
+leaves a dataset that looks complete, and rerunning it reuses the shards already written.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+
+from envs.dataset import MANIFEST, SCHEMA_VERSION, atomic_write_text, episode_table, write_shard
+
+
+def _episode_rng(seed: int, episode: int) -> tuple[int, np.random.Generator]:
+    ss = np.random.SeedSequence([seed, episode])
+    env_seed = int(ss.generate_state(1)[0])
+    return env_seed, np.random.default_rng(ss.spawn(1)[0])
+
+
+def policy_kwargs(env: str, policy_scale: float) -> dict:
+    return {"action_scale": policy_scale} if env == "pusht" else {}
+
+
+def collect_episode(env, policy, seed: int, episode: int, steps: int) -> dict[str, np.ndarray]:
+    """Roll out one episode of ``steps`` env steps; returns its ``steps + 1`` rows."""
+    env_seed, rng = _episode_rng(seed, episode)
+    obs, info = env.reset(seed=env_seed)
+    policy.reset(env, rng)
+    cols: dict[str, list] = {k: [] for k in ("pixels", "action", "proprio", "state",
+                                             "probe_state")}
+    for t in range(steps + 1):
+        action = policy(env, rng) if t < steps else env.noop_action()
+        action = np.clip(np.asarray(action, np.float32), env.action_space.low,
+                         env.action_space.high)
+        cols["pixels"].append(obs["pixels"])
+        cols["proprio"].append(obs["proprio"])
+        cols["state"].append(env.get_state().copy())
+        cols["probe_state"].append(env.probe_state().copy())
+        cols["action"].append(action)
+        if t < steps:
+            obs, *_ = env.step(action)
+    out = {k: np.stack(v) for k, v in cols.items()}
+    out["episode"] = np.full(steps + 1, episode, np.int32)
+    out["step"] = np.arange(steps + 1, dtype=np.int32)
+    return out
+
+
+def _collect_shard(args: tuple) -> dict:
+    """Worker: collect the episodes of one shard and write it. Runs in a fresh process."""
+    env_name, resolution, seed, steps, episodes, path, pkw = args
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from envs import make_env, make_policy
+
+    env = make_env(env_name, resolution=resolution)
+    policy = make_policy(env_name, **pkw)
+    parts = [collect_episode(env, policy, seed, e, steps) for e in episodes]
+    env.close()
+    rows = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    entry = write_shard(episode_table(rows), Path(path))
+    atomic_write_text(Path(path).with_suffix(".json"), json.dumps(entry))
+    return entry
+
+
+def collect(
+    env_name: str,
+    out: str | Path,
+    *,
+    episodes: int,
+    episode_steps: int,
+    resolution: int,
+    seed: int,
+    workers: int = 1,
+    episodes_per_shard: int = 5,
+    policy_scale: float = 0.5,
+    config: dict | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> Path:
+    """Collect a dataset into ``out`` (a folder that must not exist yet, or be complete)."""
+    from envs import ENVS, env_spec, make_policy
+
+    out = Path(out)
+    if (out / MANIFEST).exists():
+        return out
+    partial = out.with_name(out.name + ".partial")
+    partial.mkdir(parents=True, exist_ok=True)
+    pkw = policy_kwargs(env_name, policy_scale)
+    groups = [list(range(i, min(i + episodes_per_shard, episodes)))
+              for i in range(0, episodes, episodes_per_shard)]
+    jobs, entries = [], {}
+    for k, eps in enumerate(groups):
+        path = partial / f"shard-{k:05d}.arrow"
+        side = path.with_suffix(".json")
+        if path.exists() and side.exists():  # written by an earlier, interrupted run
+            entry = json.loads(side.read_text())
+            if path.stat().st_size == entry["bytes"]:
+                entries[k] = entry
+                continue
+        jobs.append((k, (env_name, resolution, seed, episode_steps, eps, str(path), pkw)))
+    done = len(entries)
+    if progress:
+        progress(done, len(groups))
+    t0 = time.perf_counter()
+    if workers <= 1 or len(jobs) <= 1:
+        for k, args in jobs:
+            entries[k] = _collect_shard(args)
+            done += 1
+            if progress:
+                progress(done, len(groups))
+    else:
+        ctx = get_context("spawn")
+        with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx) as pool:
+            futs = {pool.submit(_collect_shard, args): k for k, args in jobs}
+            for fut in as_completed(futs):
+                entries[futs[fut]] = fut.result()
+                done += 1
+                if progress:
+                    progress(done, len(groups))
+    wall = time.perf_counter() - t0
+    shards = [entries[k] for k in range(len(groups))]
+    spec = env_spec(env_name)
+    rows = sum(s["rows"] for s in shards)
+    content = "".join(s["sha256"] for s in shards)
+    import hashlib
+
+    manifest = {
+        "schema_version": SCHEMA_VERSION,
+        "env": env_name,
+        "env_id": ENVS[env_name],
+        "resolution": resolution,
+        "policy": make_policy(env_name, **pkw).name,
+        "policy_kwargs": pkw,
+        "seed": seed,
+        "episodes": episodes,
+        "episode_steps": episode_steps,
+        "rows": rows,
+        "env_steps": episodes * episode_steps,
+        "action_dim": spec.action_dim,
+        "probe_state_names": list(spec.probe_state_names),
+        "bytes": sum(s["bytes"] for s in shards),
+        "collect_wall_s": round(wall, 2),
+        "content_hash": hashlib.sha256(content.encode()).hexdigest()[:16],
+        "config": config or {},
+        "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        "shards": shards,
+    }
+    for side in partial.glob("shard-*.json"):
+        side.unlink()
+    atomic_write_text(partial / MANIFEST, json.dumps(manifest, indent=2))
+    if out.exists():  # an empty or stale folder without manifest
+        shutil.rmtree(out)
+    os.replace(partial, out)
+    return out

@@ -1,0 +1,262 @@
+"""The trajectory dataset: Arrow IPC shards plus a manifest, read through memory maps.
+
+Layout of a dataset folder::
+
+    manifest.json          schema version, env id and config, policy, seed, counts, checksums
+    shard-00000.arrow      Arrow IPC file, one record batch, rows = env steps
+    ...
+
+Columns: ``episode`` (int32), ``step`` (int32), ``pixels`` (fixed-size binary H*W*3, uint8 RGB),
+``action`` (float32 x A), ``proprio`` (float32 x P), ``state`` (float64 x S, the full simulator
+state), ``probe_state`` (float32 x Q). An episode of T env steps stores T + 1 rows: row i holds
+the observation o_i and the action a_i taken from it; the last row's action is zeros and is never
+used (``last`` marks it).
+
+The reader memory-maps the shards: pixel arrays are zero-copy views of the mapped files, the small
+columns are concatenated in memory. Opening checks the manifest (schema, env, shard sizes, row
+counts and sha256) so a truncated or mismatched dataset is an error, never silently used.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+
+SCHEMA_VERSION = 1
+MANIFEST = "manifest.json"
+
+
+class DatasetError(RuntimeError):
+    """A dataset that is missing, incomplete, corrupted, or not the one asked for."""
+
+
+def sha256_file(path: Path, chunk: int = 1 << 22) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def episode_table(rows: dict[str, np.ndarray]) -> pa.Table:
+    """Build the Arrow table of one or more episodes from numpy columns."""
+    pixels = np.ascontiguousarray(rows["pixels"], dtype=np.uint8)  # (N, H, W, 3)
+    n = pixels.shape[0]
+    width = int(np.prod(pixels.shape[1:]))
+    pix = pa.FixedSizeBinaryArray.from_buffers(
+        pa.binary(width), n, [None, pa.py_buffer(pixels.tobytes())]
+    )
+
+    def fsl(a: np.ndarray, typ) -> pa.Array:
+        a = np.ascontiguousarray(a)
+        return pa.FixedSizeListArray.from_arrays(pa.array(a.reshape(-1), type=typ), a.shape[1])
+
+    return pa.table(
+        {
+            "episode": pa.array(rows["episode"].astype(np.int32)),
+            "step": pa.array(rows["step"].astype(np.int32)),
+            "pixels": pix,
+            "action": fsl(rows["action"].astype(np.float32), pa.float32()),
+            "proprio": fsl(rows["proprio"].astype(np.float32), pa.float32()),
+            "state": fsl(rows["state"].astype(np.float64), pa.float64()),
+            "probe_state": fsl(rows["probe_state"].astype(np.float32), pa.float32()),
+        }
+    )
+
+
+def write_shard(table: pa.Table, path: Path) -> dict:
+    """Write one shard atomically; return its manifest entry."""
+    tmp = path.with_name(path.name + ".tmp")
+    with pa.OSFile(str(tmp), "wb") as sink, pa.ipc.new_file(sink, table.schema) as w:
+        w.write_table(table, max_chunksize=table.num_rows)
+    os.replace(tmp, path)
+    return {
+        "file": path.name,
+        "rows": table.num_rows,
+        "episodes": int(len(np.unique(table.column("episode").to_numpy()))),
+        "bytes": path.stat().st_size,
+        "sha256": sha256_file(path),
+    }
+
+
+@dataclass(frozen=True)
+class Split:
+    """Row indices of a split (train/val) of a dataset."""
+
+    train: np.ndarray
+    val: np.ndarray
+
+
+class TrajectoryDataset:
+    """A memory-mapped dataset folder. ``len(ds)`` is the number of rows (env steps)."""
+
+    def __init__(self, root: str | Path, *, env_id: str | None = None, verify: bool = True):
+        self.root = Path(root)
+        mpath = self.root / MANIFEST
+        if not mpath.exists():
+            raise DatasetError(f"{self.root}: no {MANIFEST} (missing or incomplete dataset)")
+        try:
+            self.manifest = json.loads(mpath.read_text())
+        except json.JSONDecodeError as e:
+            raise DatasetError(f"{mpath}: unreadable manifest ({e})") from None
+        m = self.manifest
+        if m.get("schema_version") != SCHEMA_VERSION:
+            raise DatasetError(
+                f"{self.root}: schema version {m.get('schema_version')} != {SCHEMA_VERSION}"
+            )
+        if env_id is not None and m.get("env_id") != env_id:
+            raise DatasetError(f"{self.root}: dataset is for {m.get('env_id')}, not {env_id}")
+        self._pixels: list[np.ndarray] = []
+        small: dict[str, list[np.ndarray]] = {k: [] for k in
+                                              ("episode", "step", "action", "proprio", "state",
+                                               "probe_state")}
+        res = int(m["resolution"])
+        for entry in m["shards"]:
+            path = self.root / entry["file"]
+            if not path.exists():
+                raise DatasetError(f"{self.root}: shard {entry['file']} is missing")
+            if path.stat().st_size != entry["bytes"]:
+                raise DatasetError(
+                    f"{path}: size {path.stat().st_size} != {entry['bytes']} in the manifest "
+                    "(truncated or rewritten shard)"
+                )
+            if verify and sha256_file(path) != entry["sha256"]:
+                raise DatasetError(f"{path}: checksum mismatch (corrupted shard)")
+            try:
+                table = pa.ipc.open_file(pa.memory_map(str(path), "r")).read_all()
+            except pa.ArrowInvalid as e:
+                raise DatasetError(f"{path}: not a valid Arrow file ({e})") from None
+            if table.num_rows != entry["rows"]:
+                raise DatasetError(f"{path}: {table.num_rows} rows != {entry['rows']}")
+            pix = table.column("pixels").combine_chunks()
+            buf = pix.buffers()[1]
+            arr = np.frombuffer(buf, dtype=np.uint8, count=table.num_rows * res * res * 3,
+                                offset=pix.offset * res * res * 3)
+            self._pixels.append(arr.reshape(table.num_rows, res, res, 3))  # zero-copy view
+            for k in small:
+                col = table.column(k).combine_chunks()
+                if isinstance(col.type, pa.FixedSizeListType):
+                    width = col.type.list_size
+                    vals = col.flatten().to_numpy(zero_copy_only=False)
+                    small[k].append(vals.reshape(-1, width))
+                else:
+                    small[k].append(col.to_numpy())
+        if not self._pixels:
+            raise DatasetError(f"{self.root}: no shards")
+        self.episode = np.concatenate(small["episode"]).astype(np.int64)
+        self.step = np.concatenate(small["step"]).astype(np.int64)
+        self.action = np.concatenate(small["action"]).astype(np.float32)
+        self.proprio = np.concatenate(small["proprio"]).astype(np.float32)
+        self.state = np.concatenate(small["state"]).astype(np.float64)
+        self.probe_state = np.concatenate(small["probe_state"]).astype(np.float32)
+        if len(self.episode) != m["rows"]:
+            raise DatasetError(f"{self.root}: {len(self.episode)} rows != {m['rows']}")
+        sizes = [p.shape[0] for p in self._pixels]
+        self._offsets = np.concatenate([[0], np.cumsum(sizes)])
+        # Episode bounds: first and last row of each row's episode.
+        change = np.flatnonzero(np.diff(self.episode)) + 1
+        starts = np.concatenate([[0], change])
+        ends = np.concatenate([change, [len(self.episode)]]) - 1
+        ep_index = np.repeat(np.arange(len(starts)), ends - starts + 1)
+        self.ep_first = starts[ep_index]
+        self.ep_last = ends[ep_index]
+        self.last = np.arange(len(self.episode)) == self.ep_last
+
+    # --- facts --------------------------------------------------------------------------------
+    def __len__(self) -> int:
+        return len(self.episode)
+
+    @property
+    def env_id(self) -> str:
+        return self.manifest["env_id"]
+
+    @property
+    def env(self) -> str:
+        return self.manifest["env"]
+
+    @property
+    def resolution(self) -> int:
+        return int(self.manifest["resolution"])
+
+    @property
+    def action_dim(self) -> int:
+        return self.action.shape[1]
+
+    @property
+    def episodes(self) -> np.ndarray:
+        return np.unique(self.episode)
+
+    @property
+    def content_hash(self) -> str:
+        return self.manifest["content_hash"]
+
+    # --- access -------------------------------------------------------------------------------
+    def pixels(self, rows: np.ndarray) -> np.ndarray:
+        """Images of the given rows, uint8 (N, H, W, 3); reads only those rows from the maps."""
+        rows = np.asarray(rows, dtype=np.int64)
+        flat = rows.reshape(-1)
+        shard = np.searchsorted(self._offsets, flat, side="right") - 1
+        out = np.empty((flat.size, self.resolution, self.resolution, 3), np.uint8)
+        for s in np.unique(shard):
+            sel = shard == s
+            out[sel] = self._pixels[s][flat[sel] - self._offsets[s]]
+        return out.reshape(*rows.shape, self.resolution, self.resolution, 3)
+
+    def rows_with_future(self, offset: int) -> np.ndarray:
+        """Rows with at least ``offset`` env steps left in their episode."""
+        return np.flatnonzero(np.arange(len(self)) + offset <= self.ep_last)
+
+    def episode_split(self, val_frac: float, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """Episode ids split into (train, val), disjoint; at least one of each when possible."""
+        eps = self.episodes
+        rng = np.random.default_rng(seed)
+        perm = rng.permutation(eps)
+        n_val = int(round(len(eps) * val_frac))
+        n_val = min(max(n_val, 1), len(eps) - 1) if len(eps) > 1 else 0
+        return np.sort(perm[n_val:]), np.sort(perm[:n_val])
+
+
+class SegmentView:
+    """The frame-skip view: model steps of ``frame_skip`` env steps with action blocks.
+
+    A sample anchored at row r has the frames at rows r + j*frame_skip for j in
+    -(history-1) .. segment (history frames before the segment start are clamped to the
+    episode's first row) and the action blocks of the segment's model steps::
+
+        frames  (history - 1 + segment + 1,)  row indices
+        actions (segment, frame_skip * action_dim)
+    """
+
+    def __init__(self, ds: TrajectoryDataset, frame_skip: int, segment: int, history: int):
+        self.ds, self.fs, self.L, self.k = ds, frame_skip, segment, history
+        n = np.arange(len(ds))
+        self.anchors = np.flatnonzero(n + segment * frame_skip <= ds.ep_last)
+
+    def __len__(self) -> int:
+        return len(self.anchors)
+
+    def frame_rows(self, anchor_rows: np.ndarray) -> np.ndarray:
+        """(N, k - 1 + L + 1) row indices of the frames of the samples anchored at these rows."""
+        r = np.asarray(anchor_rows, dtype=np.int64)[:, None]
+        j = np.arange(-(self.k - 1), self.L + 1)[None, :]
+        rows = r + j * self.fs
+        return np.maximum(rows, self.ds.ep_first[r[:, 0]][:, None])
+
+    def action_blocks(self, anchor_rows: np.ndarray) -> np.ndarray:
+        """(N, L, frame_skip * action_dim) action blocks of the segment's model steps."""
+        r = np.asarray(anchor_rows, dtype=np.int64)[:, None]
+        rows = r + np.arange(self.L * self.fs)[None, :]  # (N, L*fs)
+        acts = self.ds.action[rows]  # (N, L*fs, A)
+        return acts.reshape(len(r), self.L, self.fs * self.ds.action_dim)

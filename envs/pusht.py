@@ -1,0 +1,376 @@
+"""PushT: push a T-shaped block to a goal pose with a disc agent (pymunk physics, numpy render).
+
+The facts below are those of stable-worldmodel 0.1.1 ``envs/pusht`` (``PushT`` with its default
+variation values); the code is our own.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pymunk
+
+from envs.base import CollectPolicy, EnvSpec, GoalEnv
+from envs.raster import Canvas
+
+Array = np.ndarray
+TWO_PI = 2.0 * np.pi
+
+# --- geometry (stable-worldmodel 0.1.1 envs/pusht, default variation values) -------------------
+WORLD = 512.0
+"""World side in px (the reference's pygame window)."""
+WALLS = (((5.0, 506.0), (5.0, 5.0)), ((5.0, 5.0), (506.0, 5.0)),
+         ((506.0, 5.0), (506.0, 506.0)), ((5.0, 506.0), (506.0, 506.0)))  # fmt: skip
+WALL_RADIUS = 2.0
+AGENT_RADIUS = 15.0
+"""0.375 * agent scale 40."""
+T_SCALE = 40.0
+"""Block scale; the T is ``4 * scale`` wide and ``4 * scale`` tall with bars ``scale`` thick."""
+T_BAR = (-2.0 * T_SCALE, 0.0, 2.0 * T_SCALE, T_SCALE)  # (x0, y0, x1, y1) in the body frame
+T_STEM = (-0.5 * T_SCALE, T_SCALE, 0.5 * T_SCALE, 4.0 * T_SCALE)
+T_COG = (0.0, 0.5 * (0.5 * T_SCALE + 2.5 * T_SCALE))
+"""Mean of the two rectangles' centroids, (0, 60): the reference's choice (not area-weighted)."""
+
+# --- control -----------------------------------------------------------------------------------
+K_P, K_V = 100.0, 20.0
+DT = 0.01
+N_SUBSTEPS = 10
+"""1 / (dt * control_hz) with control_hz = 10."""
+ACTION_SCALE = 100.0
+"""Relative action: PD target = agent position + 100 px * action."""
+
+# --- success -----------------------------------------------------------------------------------
+POS_TOL = 20.0
+ANGLE_TOL = np.pi / 9
+
+# --- colours (pygame names used by the reference) ----------------------------------------------
+BACKGROUND = (255, 255, 255)
+WALL_COLOR = (211, 211, 211)  # LightGray
+BLOCK_COLOR = (119, 136, 153)  # LightSlateGray
+AGENT_COLOR = (65, 105, 225)  # RoyalBlue
+GOAL_COLOR = (144, 238, 144)  # LightGreen
+GOAL_MARKER_POSE = (256.0, 256.0, np.pi / 4)
+"""The reference's fixed goal marker (variation ``goal.position`` / ``goal.angle``)."""
+
+# --- state layout ------------------------------------------------------------------------------
+STATE_NAMES = (
+    "agent_x", "agent_y", "block_x", "block_y", "block_angle",
+    "agent_vx", "agent_vy", "block_vx", "block_vy", "block_omega",
+)  # fmt: skip
+STATE_DIM = len(STATE_NAMES)
+
+
+def wrap_angle(a: float) -> float:
+    """``a`` modulo 2 pi, in ``[0, 2 pi)``."""
+    w = float(a) % TWO_PI
+    return 0.0 if w >= TWO_PI else w
+
+
+def angle_error(a: Array | float, b: Array | float) -> Array | float:
+    """Absolute angle difference wrapped to ``[0, pi]``."""
+    d = np.abs(np.asarray(a, np.float64) - np.asarray(b, np.float64)) % TWO_PI
+    return np.minimum(d, TWO_PI - d)
+
+
+def t_block_sdf(px: Array, py: Array, bx: float, by: float, angle: float) -> Array:
+    """Signed distance (px) of world points to the T posed at ``(bx, by, angle)``; <0 inside."""
+    c, s = np.cos(angle), np.sin(angle)
+    dx, dy = np.asarray(px) - bx, np.asarray(py) - by
+    u, v = c * dx + s * dy, -s * dx + c * dy
+    out = None
+    for x0, y0, x1, y1 in (T_BAR, T_STEM):
+        qx = np.abs(u - 0.5 * (x0 + x1)) - 0.5 * (x1 - x0)
+        qy = np.abs(v - 0.5 * (y0 + y1)) - 0.5 * (y1 - y0)
+        d = np.hypot(np.maximum(qx, 0), np.maximum(qy, 0)) + np.minimum(np.maximum(qx, qy), 0)
+        out = d if out is None else np.minimum(out, d)
+    return out
+
+
+class PushT(GoalEnv):
+    """Push a T-shaped block with a kinematic disc agent (stable-worldmodel 0.1.1 envs/pusht).
+
+    Facts kept from the reference (default variation values):
+
+    - 512 x 512 px world with four static wall segments (5..506 px, radius 2);
+    - agent: kinematic pymunk disc of radius 15 (0.375 * scale 40), driven by a PD controller
+      ``a = k_p (target - p) + k_v (0 - v)`` with ``k_p = 100, k_v = 20``; the target is
+      ``agent position + 100 px * action`` (relative actions, ``Box(-1, 1, (2,))``), fixed for
+      the env step; ``dt = 0.01`` with 10 physics substeps per env step (10 Hz control);
+    - block: a T of two rectangles, bar ``160 x 40`` (body frame ``x in [-80, 80], y in [0, 40]``)
+      and stem ``40 x 120`` (``x in [-20, 20], y in [40, 160]``), mass 1, moment of inertia twice
+      ``moment_for_poly(1, bar)`` and centre of gravity (0, 60), as the reference sets them;
+      the block position in the state is the body origin (top middle of the bar);
+    - space: no gravity, ``damping = 0`` (bodies keep no velocity of their own between substeps:
+      quasi-static pushing); contact friction 0 (the reference sets ``friction`` on the bodies,
+      which pymunk ignores, so its shapes keep pymunk's default of 0);
+    - success: ``norm(goal[:4] - cur[:4]) < 20`` px (agent xy and block xy together) and the
+      block angle error (modulo 2 pi) ``< pi / 9``;
+    - start distribution: agent uniform in ``[50, 450]^2``, block in ``[100, 400]^2``, angle
+      uniform; colours white background, LightSlateGray block, RoyalBlue agent.
+
+    Our choices (deviations from the reference):
+
+    - the simulator is rebuilt from the state vector at the start of every env step, so a step
+      is a pure function of the 10-d state (``set_state`` reproduces a trajectory bit for bit);
+      the price is that the contact solver is not warm-started across env steps;
+    - ``set_state`` does not run an extra physics substep (the reference's ``_set_state`` does);
+    - agent and block are not sampled overlapping (a TODO in the reference);
+    - rendering is our own antialiased numpy rasteriser drawn directly at ``resolution`` (the
+      reference draws with pygame at 512 px and resizes with cv2); the agent is drawn over the
+      block; the reference's fixed green goal marker is off by default (``render_goal_marker``).
+
+    State (float64, ``STATE_NAMES``): agent xy, block xy, block angle in ``[0, 2 pi)``, agent
+    velocity xy, block velocity xy, block angular velocity. Probe state: the first five.
+    Proprio: agent xy and agent velocity xy (as the reference).
+    """
+
+    spec_info = EnvSpec(
+        name="pusht",
+        env_id="rwm/PushT-v0",
+        action_dim=2,
+        proprio_dim=4,
+        state_dim=STATE_DIM,
+        probe_state_dim=5,
+        probe_state_names=("agent_x", "agent_y", "block_x", "block_y", "block_angle"),
+        max_episode_steps=200,
+    )
+
+    def __init__(
+        self,
+        resolution: int = 64,
+        render_mode: str | None = "rgb_array",
+        render_goal_marker: bool = False,
+    ):
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+        super().__init__(resolution, render_mode)
+        self.render_goal_marker = bool(render_goal_marker)
+        self._state = np.zeros(STATE_DIM, np.float64)  # (10,)
+        self._state[[0, 1, 2, 3]] = (256.0, 400.0, 400.0, 100.0)  # the reference's initial pose
+        self._canvas = Canvas(self.resolution, WORLD)
+        self._background = self._draw_background()  # (R, R, 3) uint8, static
+
+    # --- state ----------------------------------------------------------------------------------
+    def get_state(self) -> Array:
+        return self._state.copy()  # (10,)
+
+    def set_state(self, state: Array) -> None:
+        """Set the full state; a 5-d (probe) or 7-d (reference: + agent velocity) vector is
+        accepted too, missing velocities being zero."""
+        s = np.asarray(state, np.float64).reshape(-1)
+        if s.shape[0] not in (5, 7, STATE_DIM):
+            raise ValueError(f"PushT state must have 5, 7 or {STATE_DIM} entries, got {s.shape}")
+        full = np.zeros(STATE_DIM, np.float64)
+        full[: s.shape[0]] = s
+        full[4] = wrap_angle(full[4])
+        self._state = full
+
+    def probe_state(self) -> Array:
+        return self._state[:5].copy()  # (5,)
+
+    def proprio(self) -> Array:
+        return self._state[[0, 1, 5, 6]].copy()  # (4,) agent xy, agent velocity xy
+
+    # --- physics --------------------------------------------------------------------------------
+    def _build_space(self, s: Array) -> tuple[pymunk.Space, pymunk.Body, pymunk.Body]:
+        """A fresh pymunk space holding the state ``s`` (no cached contacts)."""
+        space = pymunk.Space()
+        space.gravity = (0.0, 0.0)
+        space.damping = 0.0
+        for a, b in WALLS:
+            space.add(pymunk.Segment(space.static_body, a, b, WALL_RADIUS))
+
+        agent = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
+        space.add(agent, pymunk.Circle(agent, AGENT_RADIUS))
+        agent.position = (s[0], s[1])
+        agent.velocity = (s[5], s[6])
+
+        bar = _rect_vertices(T_BAR)
+        block = pymunk.Body(1.0, 2.0 * pymunk.moment_for_poly(1.0, bar))
+        space.add(block, pymunk.Poly(block, bar), pymunk.Poly(block, _rect_vertices(T_STEM)))
+        block.center_of_gravity = T_COG
+        block.angle = s[4]  # angle first, then position: the origin lands exactly on (x, y)
+        block.position = (s[2], s[3])
+        block.velocity = (s[7], s[8])
+        block.angular_velocity = s[9]
+        return space, agent, block
+
+    def _apply_action(self, action: Array) -> None:
+        space, agent, block = self._build_space(self._state)
+        a = np.asarray(action, np.float64)
+        target = pymunk.Vec2d(*agent.position) + pymunk.Vec2d(a[0], a[1]) * ACTION_SCALE
+        for _ in range(N_SUBSTEPS):
+            acc = K_P * (target - agent.position) - K_V * agent.velocity
+            agent.velocity = agent.velocity + acc * DT
+            space.step(DT)
+        self._state = np.array(
+            [
+                *agent.position,
+                *block.position,
+                wrap_angle(block.angle),
+                *agent.velocity,
+                *block.velocity,
+                block.angular_velocity,
+            ],
+            np.float64,
+        )
+
+    # --- rendering ------------------------------------------------------------------------------
+    def _draw_background(self) -> Array:
+        cv = self._canvas
+        img = cv.blank(BACKGROUND)
+        if self.render_goal_marker:
+            x, y, a = GOAL_MARKER_POSE
+            cv.fill_rotated_rects(img, (T_BAR, T_STEM), x, y, a, GOAL_COLOR)
+        for a, b in WALLS:
+            cv.stroke_segment(img, a, b, WALL_RADIUS, WALL_COLOR)
+        return img
+
+    def render(self) -> Array:
+        s = self._state
+        img = self._background.copy()  # (R, R, 3) uint8
+        self._canvas.fill_rotated_rects(img, (T_BAR, T_STEM), s[2], s[3], s[4], BLOCK_COLOR)
+        self._canvas.fill_disc(img, s[0], s[1], AGENT_RADIUS, AGENT_COLOR)
+        return img
+
+    # --- goals ----------------------------------------------------------------------------------
+    def is_success(self) -> bool:
+        g, s = self._goal_state, self._state
+        if g is None:
+            return False
+        pos_ok = np.linalg.norm(g[:4] - s[:4]) < POS_TOL
+        return bool(pos_ok and angle_error(g[4], s[4]) < ANGLE_TOL)
+
+    def goal_distance(self) -> float:
+        """``norm(goal[:4] - cur[:4])`` in px (agent xy and block xy)."""
+        if self._goal_state is None:
+            return float("nan")
+        return float(np.linalg.norm(self._goal_state[:4] - self._state[:4]))
+
+    def is_hard_goal(self, start_state: Array, goal_state: Array) -> bool:
+        """True when the block itself must move: the start block pose is not already within
+        the success tolerances (20 px, pi / 9) of the goal block pose."""
+        s, g = np.asarray(start_state, np.float64), np.asarray(goal_state, np.float64)
+        close = np.linalg.norm(g[2:4] - s[2:4]) < POS_TOL and angle_error(g[4], s[4]) < ANGLE_TOL
+        return not bool(close)
+
+    def _sample_pose(self, rng: np.random.Generator) -> Array:
+        """Agent in [50, 450]^2, block in [100, 400]^2, uniform angle; agent not touching block."""
+        while True:
+            agent = rng.uniform(50.0, 450.0, 2)
+            block = rng.uniform(100.0, 400.0, 2)
+            angle = rng.uniform(0.0, TWO_PI)
+            if t_block_sdf(agent[0], agent[1], block[0], block[1], angle) > AGENT_RADIUS + 2.0:
+                return np.array([*agent, *block, angle, 0, 0, 0, 0, 0], np.float64)
+
+    def _sample_start_and_goal(self) -> tuple[Array, Array]:
+        return self._sample_pose(self.np_random), self._sample_pose(self.np_random)
+
+
+def _rect_vertices(rect: tuple[float, float, float, float]) -> list[tuple[float, float]]:
+    x0, y0, x1, y1 = rect
+    return [(x0, y1), (x1, y1), (x1, y0), (x0, y0)]
+
+
+class PushTWeakPolicy(CollectPolicy):
+    """The weak random data policy of stable-worldmodel 0.1.1 envs/pusht (``WeakPolicy``).
+
+    Each step samples a relative move ``u ~ U[-1, 1]^2 * action_scale``, turns it into the PD
+    target ``agent + 100 px * u``, clips that target to ``centre +- box`` px (so the agent keeps
+    touching the block) and returns the action that reaches the clipped target, clipped to
+    ``[-1, 1]``. The reference samples at full scale (``action_scale = 1``) and centres the box
+    on the block's position (its body origin, the top middle of the bar); PROTOCOL.md measured
+    that 0.5 keeps the block's motion per 25 steps in a learnable range.
+
+    Options of ours (see ``block_motion_stats`` for what they do to the data):
+
+    - ``box_center="cog"`` centres the box on the block's centre of gravity instead of its
+      origin, so the box covers the whole T rather than reaching 100 px past the top of the bar;
+    - ``aim_every > 0``: every ``aim_every`` steps an aim point is drawn uniformly inside the T
+      (world-fixed once drawn) and the sampled move gets a pull ``aim_gain * (aim - agent) /
+      100 px`` toward it, so the agent presses into the block at varied (often off-centre)
+      contact points and the block both slides and turns.
+    """
+
+    name = "pusht_weak"
+
+    def __init__(
+        self,
+        action_scale: float = 0.5,
+        box: float = 100.0,
+        box_center: str = "origin",
+        aim_every: int = 0,
+        aim_gain: float = 0.2,
+    ):
+        if box_center not in ("origin", "cog"):
+            raise ValueError(f"box_center must be 'origin' or 'cog', got {box_center!r}")
+        self.action_scale = float(action_scale)
+        self.box = float(box)
+        self.box_center = box_center
+        self.aim_every = int(aim_every)
+        self.aim_gain = float(aim_gain)
+        self._t = 0
+        self._aim: Array | None = None
+
+    def reset(self, env: GoalEnv, rng: np.random.Generator) -> None:
+        self._t = 0
+        self._aim = None
+
+    @staticmethod
+    def _to_world(s: Array, local: Array) -> Array:
+        c, si = np.cos(s[4]), np.sin(s[4])
+        return s[2:4] + np.array([c * local[0] - si * local[1], si * local[0] + c * local[1]])
+
+    def _sample_aim(self, s: Array, rng: np.random.Generator) -> Array:
+        areas = np.array([(r[2] - r[0]) * (r[3] - r[1]) for r in (T_BAR, T_STEM)])
+        x0, y0, x1, y1 = (T_BAR, T_STEM)[int(rng.choice(2, p=areas / areas.sum()))]
+        return self._to_world(s, np.array([rng.uniform(x0, x1), rng.uniform(y0, y1)]))
+
+    def __call__(self, env: GoalEnv, rng: np.random.Generator) -> Array:
+        s = env.get_state()  # (10,)
+        agent = s[0:2]
+        centre = s[2:4] if self.box_center == "origin" else self._to_world(s, np.array(T_COG))
+        move = rng.uniform(-1.0, 1.0, 2) * self.action_scale  # (2,)
+        if self.aim_every > 0:
+            if self._aim is None or self._t % self.aim_every == 0:
+                self._aim = self._sample_aim(s, rng)
+            move = move + self.aim_gain * (self._aim - agent) / ACTION_SCALE
+        self._t += 1
+        target = np.clip(agent + ACTION_SCALE * move, centre - self.box, centre + self.box)
+        return np.clip((target - agent) / ACTION_SCALE, -1.0, 1.0).astype(np.float32)
+
+
+def block_motion_stats(states: Array, episode: Array, offset: int = 25) -> dict[str, float]:
+    """Block-motion statistics of a PushT dataset (PROTOCOL.md: report them for every dataset).
+
+    Args:
+        states: (N, state_dim) full states in time order (block xy at 2:4, angle at 4).
+        episode: (N,) episode id of each row; rows of an episode are contiguous.
+        offset: horizon (env steps) of the displacement / rotation statistics.
+
+    Returns:
+        ``moving_fraction``: fraction of within-episode steps whose block position changes by
+        more than 0.5 px or angle by more than 0.01 rad; ``mean_disp_px_25``: mean block
+        displacement (px) between rows ``offset`` steps apart in the same episode;
+        ``mean_rot_rad_25``: mean absolute wrapped rotation (rad) over the same pairs. NaN where
+        no pair exists.
+    """
+    states = np.asarray(states, np.float64)
+    episode = np.asarray(episode)
+    pos, ang = states[:, 2:4], states[:, 4]  # (N, 2), (N,)
+
+    def pairs(k: int) -> tuple[Array, Array]:
+        if k <= 0 or len(states) <= k:
+            return np.zeros(0), np.zeros(0)
+        same = episode[k:] == episode[:-k]  # (N - k,)
+        disp = np.linalg.norm(pos[k:] - pos[:-k], axis=1)[same]
+        rot = angle_error(ang[k:], ang[:-k])[same]
+        return disp, rot
+
+    d1, r1 = pairs(1)
+    dk, rk = pairs(int(offset))
+    moving = (d1 > 0.5) | (r1 > 0.01)
+    return {
+        "moving_fraction": float(moving.mean()) if moving.size else float("nan"),
+        "mean_disp_px_25": float(dk.mean()) if dk.size else float("nan"),
+        "mean_rot_rad_25": float(rk.mean()) if rk.size else float("nan"),
+    }

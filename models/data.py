@@ -1,0 +1,111 @@
+"""The Lightning DataModule over the memory-mapped dataset.
+
+A sample is a segment of the frame-skip view (``envs.dataset.SegmentView``): uint8 frames
+(k-1 + L + 1, H, W, 3) and standardised action blocks (L, frame_skip * A). The split is
+sample-level 90/10 (the paper), seeded; action mean/std are fitted on the training split's rows
+and stored in the checkpoint (``action_mean``/``action_std`` buffers of the model).
+"""
+
+from __future__ import annotations
+
+import lightning as L
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset, Sampler
+
+from envs.dataset import SegmentView, TrajectoryDataset
+
+
+def action_stats(ds: TrajectoryDataset, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-dimension mean/std of the actions at ``rows`` (the last row of an episode has none)."""
+    rows = rows[~ds.last[rows]]
+    a = ds.action[rows]
+    return a.mean(0).astype(np.float32), (a.std(0) + 1e-6).astype(np.float32)
+
+
+class SegmentSet(Dataset):
+    """Batched access: ``__getitems__`` returns a whole batch as one dict of tensors."""
+
+    def __init__(self, view: SegmentView, anchors: np.ndarray, mean: np.ndarray, std: np.ndarray):
+        self.view, self.anchors = view, anchors
+        fs = view.fs
+        self.mean, self.std = np.tile(mean, fs), np.tile(std, fs)  # per block element
+
+    def __len__(self) -> int:
+        return len(self.anchors)
+
+    def batch(self, idx) -> dict[str, torch.Tensor]:
+        anchors = self.anchors[np.asarray(idx)]
+        rows = self.view.frame_rows(anchors)  # (B, F)
+        frames = self.view.ds.pixels(rows)  # (B, F, H, W, 3) uint8
+        acts = (self.view.action_blocks(anchors) - self.mean) / self.std  # (B, L, fs*A)
+        return {
+            "frames": torch.from_numpy(frames),
+            "actions": torch.from_numpy(acts.astype(np.float32)),
+            "rows": torch.from_numpy(rows),
+        }
+
+    def __getitems__(self, idx):
+        return self.batch(idx)
+
+    def __getitem__(self, i):
+        b = self.batch([i])
+        return {k: v[0] for k, v in b.items()}
+
+
+class EpochShuffle(Sampler):
+    """Seeded shuffled batches of indices; a new permutation every epoch."""
+
+    def __init__(self, n: int, batch_size: int, seed: int, shuffle: bool = True):
+        self.n, self.bs, self.seed, self.shuffle, self.epoch = n, batch_size, seed, shuffle, 0
+
+    def __iter__(self):
+        if self.shuffle:
+            perm = np.random.default_rng([self.seed, self.epoch]).permutation(self.n)
+            self.epoch += 1
+        else:
+            perm = np.arange(self.n)
+        stop = self.n - self.n % self.bs if self.shuffle and self.n >= self.bs else self.n
+        for i in range(0, stop, self.bs):
+            yield perm[i: i + self.bs].tolist()
+
+    def __len__(self):
+        if self.shuffle and self.n >= self.bs:
+            return self.n // self.bs
+        return -(-self.n // self.bs)
+
+
+def _identity(batch):
+    return batch
+
+
+class SegmentDataModule(L.LightningDataModule):
+    def __init__(self, ds: TrajectoryDataset, *, frame_skip: int, segment: int, history: int,
+                 batch_size: int, val_frac: float = 0.1, seed: int = 0, num_workers: int = 0):
+        super().__init__()
+        self.ds, self.bs, self.seed, self.num_workers = ds, batch_size, seed, num_workers
+        self.view = SegmentView(ds, frame_skip, segment, history)
+        if len(self.view) < 4:
+            raise ValueError(f"dataset {ds.root} has only {len(self.view)} segments")
+        rng = np.random.default_rng(seed)
+        perm = rng.permutation(len(self.view.anchors))
+        n_val = max(1, int(round(len(perm) * val_frac)))
+        self.val_anchors = np.sort(self.view.anchors[perm[:n_val]])
+        self.train_anchors = np.sort(self.view.anchors[perm[n_val:]])
+        # fitted on the training split's rows only
+        train_rows = np.unique(self.view.frame_rows(self.train_anchors)[:, history - 1:].ravel())
+        self.mean, self.std = action_stats(ds, train_rows)
+        self.train_set = SegmentSet(self.view, self.train_anchors, self.mean, self.std)
+        self.val_set = SegmentSet(self.view, self.val_anchors, self.mean, self.std)
+
+    def _loader(self, ds: SegmentSet, shuffle: bool) -> DataLoader:
+        bs = min(self.bs, len(ds)) if shuffle else self.bs
+        return DataLoader(ds, batch_sampler=EpochShuffle(len(ds), bs, self.seed, shuffle),
+                          collate_fn=_identity, num_workers=self.num_workers,
+                          persistent_workers=self.num_workers > 0)
+
+    def train_dataloader(self):
+        return self._loader(self.train_set, True)
+
+    def val_dataloader(self):
+        return self._loader(self.val_set, False)

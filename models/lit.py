@@ -1,0 +1,138 @@
+"""LightningModules: a shared base (optimiser, schedule, action statistics, R^2 bookkeeping) and
+the RWM module. Baselines subclass ``WorldModelModule`` too."""
+
+from __future__ import annotations
+
+import math
+
+import lightning as L
+import torch
+
+from harness.config import ModelConfig, TrainConfig
+from models.encoders import Encoder
+from models.rwm import IDM, rwm_losses
+
+
+class R2:
+    """Streaming R^2 = 1 - SSE/SST over all elements, per-dimension SST (targets standardised)."""
+
+    def __init__(self):
+        self.reset()
+
+    def reset(self):
+        self.n, self.s, self.ss, self.sse = 0, 0.0, 0.0, 0.0
+
+    def update(self, pred: torch.Tensor, target: torch.Tensor):
+        p = pred.detach().float().reshape(-1, pred.shape[-1])
+        t = target.detach().float().reshape(-1, target.shape[-1])
+        self.n += len(t)
+        self.s = self.s + t.sum(0)
+        self.ss = self.ss + (t * t).sum(0)
+        self.sse = self.sse + ((p - t) ** 2).sum(0)
+
+    def compute(self) -> float:
+        if self.n < 2:
+            return float("nan")
+        sst = self.ss - self.s * self.s / self.n
+        return float(1 - self.sse.sum() / sst.sum().clamp_min(1e-8))
+
+
+class WorldModelModule(L.LightningModule):
+    """Common parts: the encoder, action statistics, AdamW + linear warmup + cosine."""
+
+    def __init__(self, model: dict, train: dict, *, resolution: int, action_dim: int,
+                 total_steps: int):
+        super().__init__()
+        self.save_hyperparameters()
+        self.mcfg = ModelConfig(**model)
+        self.tcfg = TrainConfig(**{k: tuple(v) if isinstance(v, list) else v
+                                   for k, v in train.items()})
+        self.resolution, self.action_dim, self.total_steps = resolution, action_dim, total_steps
+        self.block = self.mcfg.frame_skip * action_dim
+        self.encoder = Encoder(self.mcfg.encoder, resolution, self.mcfg.latent_dim,
+                               self.mcfg.cnn_width, self.mcfg.latent_norm)
+        self.register_buffer("action_mean", torch.zeros(action_dim))
+        self.register_buffer("action_std", torch.ones(action_dim))
+
+    def set_action_stats(self, mean, std):
+        self.action_mean.copy_(torch.as_tensor(mean))
+        self.action_std.copy_(torch.as_tensor(std))
+
+    def standardise(self, actions: torch.Tensor) -> torch.Tensor:
+        """Raw env actions (..., A) -> standardised."""
+        return (actions - self.action_mean) / self.action_std
+
+    def unstandardise_blocks(self, blocks: torch.Tensor) -> torch.Tensor:
+        """Standardised blocks (..., frame_skip * A) -> raw actions (..., frame_skip, A)."""
+        a = blocks.reshape(*blocks.shape[:-1], self.mcfg.frame_skip, self.action_dim)
+        return a * self.action_std + self.action_mean
+
+    def encode(self, frames: torch.Tensor) -> torch.Tensor:
+        return self.encoder(frames)
+
+    def configure_optimizers(self):
+        opt = torch.optim.AdamW(self.parameters(), lr=self.tcfg.lr,
+                                weight_decay=self.tcfg.weight_decay)
+        total = max(1, self.total_steps)
+        warm = max(1, int(total * self.tcfg.warmup_frac))
+
+        def lr_at(step: int) -> float:
+            if step < warm:
+                return (step + 1) / warm
+            progress = min(1.0, (step - warm) / max(1, total - warm))
+            return 0.5 * (1 + math.cos(math.pi * progress))
+
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_at)
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
+
+    def _check_finite(self, loss: torch.Tensor):
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"non-finite training loss at step {self.global_step}")
+
+
+class RWMModule(WorldModelModule):
+    """Encoder + IDM trained with L_int, L_enc and L_consist (switchable)."""
+
+    method = "rwm"
+
+    def __init__(self, model: dict, train: dict, *, resolution: int, action_dim: int,
+                 total_steps: int):
+        super().__init__(model, train, resolution=resolution, action_dim=action_dim,
+                         total_steps=total_steps)
+        m = self.mcfg
+        self.idm = IDM(m.latent_dim, m.history, self.block, m.idm_hidden)
+        self._r2_enc, self._r2_int = R2(), R2()
+
+    def losses(self, batch):
+        m = self.mcfg
+        z = self.encode(batch["frames"])  # (B, k-1+L+1, D)
+        return rwm_losses(z, batch["actions"], self.idm, history=m.history,
+                          use_int=m.loss_int, use_enc=m.loss_enc, use_consist=m.loss_consist,
+                          lambda_enc=m.lambda_enc, lambda_consist=m.lambda_consist,
+                          consist_stopgrad=m.consist_stopgrad)
+
+    def training_step(self, batch, batch_idx):
+        out = self.losses(batch)
+        self._check_finite(out.total)
+        self.log_dict({"train/loss": out.total, "train/l_int": out.int, "train/l_enc": out.enc,
+                       "train/l_consist": out.consist}, prog_bar=False, on_step=True)
+        return out.total
+
+    def on_validation_epoch_start(self):
+        self._r2_enc.reset()
+        self._r2_int.reset()
+
+    def validation_step(self, batch, batch_idx):
+        m = self.mcfg
+        z = self.encode(batch["frames"])
+        # all three terms are always measured on validation, whichever are trained
+        out = rwm_losses(z, batch["actions"], self.idm, history=m.history)
+        self._r2_enc.update(out.pred_enc, batch["actions"])
+        self._r2_int.update(out.pred_int, batch["actions"])
+        bs = len(z)
+        self.log_dict({"val/l_int": out.int, "val/l_enc": out.enc, "val/l_consist": out.consist},
+                      batch_size=bs, on_epoch=True)
+
+    def on_validation_epoch_end(self):
+        self.log("val/r2_enc", self._r2_enc.compute())
+        self.log("val/r2_int", self._r2_int.compute())
