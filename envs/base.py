@@ -152,6 +152,13 @@ class GoalEnv(gym.Env):
         self.set_goal(goal)
         return self._obs(), self._info()
 
+    def advance(self, action) -> bool:
+        """Step the simulator without rendering; return the success test. The evaluator uses
+        this between replans (rendering only when a planner needs an image)."""
+        action = np.clip(np.asarray(action, np.float32), self.action_space.low, self.action_space.high)
+        self._apply_action(action)
+        return self._goal_state is not None and bool(self.is_success())
+
     def step(self, action):
         action = np.clip(np.asarray(action, np.float32), self.action_space.low, self.action_space.high)
         self._apply_action(action)

@@ -28,8 +28,12 @@ state. Deviations from OGBench, all documented here:
   i.e. its step depends on more than the simulator state. With the forward pass the step is a
   function of the state vector (``qpos``, ``qvel``, solver warm start) and the action only, so
   ``set_state`` reproduces a trajectory exactly.
+- the state carries MuJoCo's constraint-solver warm start (``qacc_warmstart``) beside ``qpos``
+  and ``qvel`` (see ``Cube``), so a resumed trajectory is bitwise identical;
 - frames come from our own ``mujoco.Renderer`` (shadows and multisampling off) instead of
-  OGBench's (default quality), and OGBench's goal-cube marker is never drawn.
+  OGBench's (default quality), and OGBench's goal-cube marker is never drawn;
+- a plain ``reset()`` draws the goal as a second reset-like random scene (OGBench instead moves
+  only its invisible mocap target); the probe's cube quaternion has its sign fixed to ``w >= 0``.
 """
 
 from __future__ import annotations

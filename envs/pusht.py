@@ -31,6 +31,20 @@ T_STEM = (-0.5 * T_SCALE, T_SCALE, 0.5 * T_SCALE, 4.0 * T_SCALE)
 T_COG = (0.0, 0.5 * (0.5 * T_SCALE + 2.5 * T_SCALE))
 """Mean of the two rectangles' centroids, (0, 60): the reference's choice (not area-weighted)."""
 
+INNER = (5.0 + WALL_RADIUS, 506.0 - WALL_RADIUS)
+"""Inner faces of the walls (the free area is ``[7, 504]^2``)."""
+_FAR = 200.0
+WALL_SLABS = (
+    (-_FAR, -_FAR, INNER[0], WORLD + _FAR),
+    (INNER[1], -_FAR, WORLD + _FAR, WORLD + _FAR),
+    (-_FAR, -_FAR, WORLD + _FAR, INNER[0]),
+    (-_FAR, INNER[1], WORLD + _FAR, WORLD + _FAR),
+)
+"""Collision shapes of the walls: thick static slabs whose inner faces are the faces of the
+reference's wall segments, so a block squeezed into a corner cannot tunnel out of the arena."""
+ARENA = (5.0 + WALL_RADIUS + AGENT_RADIUS, 506.0 - WALL_RADIUS - AGENT_RADIUS)
+"""Range of agent centres that keep the disc inside the walls."""
+
 # --- control -----------------------------------------------------------------------------------
 K_P, K_V = 100.0, 20.0
 DT = 0.01
@@ -86,6 +100,13 @@ def t_block_sdf(px: Array, py: Array, bx: float, by: float, angle: float) -> Arr
     return out
 
 
+def t_block_corners(bx: float, by: float, angle: float) -> Array:
+    """World corners of the two rectangles of the T posed at ``(bx, by, angle)``: (8, 2)."""
+    c, s = np.cos(angle), np.sin(angle)
+    uv = np.array([(u, v) for (x0, y0, x1, y1) in (T_BAR, T_STEM) for u in (x0, x1) for v in (y0, y1)])
+    return np.stack([bx + c * uv[:, 0] - s * uv[:, 1], by + s * uv[:, 0] + c * uv[:, 1]], axis=1)
+
+
 class PushT(GoalEnv):
     """Push a T-shaped block with a kinematic disc agent (stable-worldmodel 0.1.1 envs/pusht).
 
@@ -114,7 +135,8 @@ class PushT(GoalEnv):
       is a pure function of the 10-d state (``set_state`` reproduces a trajectory bit for bit);
       the price is that the contact solver is not warm-started across env steps;
     - ``set_state`` does not run an extra physics substep (the reference's ``_set_state`` does);
-    - agent and block are not sampled overlapping (a TODO in the reference);
+    - sampled poses never put the T across a wall (the reference's ranges allow it, and the
+      physics then ejects the block from the arena) nor the agent on the T (a TODO there);
     - rendering is our own antialiased numpy rasteriser drawn directly at ``resolution`` (the
       reference draws with pygame at 512 px and resizes with cv2); the agent is drawn over the
       block; the reference's fixed green goal marker is off by default (``render_goal_marker``).
@@ -176,8 +198,8 @@ class PushT(GoalEnv):
         space = pymunk.Space()
         space.gravity = (0.0, 0.0)
         space.damping = 0.0
-        for a, b in WALLS:
-            space.add(pymunk.Segment(space.static_body, a, b, WALL_RADIUS))
+        for rect in WALL_SLABS:
+            space.add(pymunk.Poly(space.static_body, _rect_vertices(rect)))
 
         agent = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
         space.add(agent, pymunk.Circle(agent, AGENT_RADIUS))
@@ -202,6 +224,7 @@ class PushT(GoalEnv):
             acc = K_P * (target - agent.position) - K_V * agent.velocity
             agent.velocity = agent.velocity + acc * DT
             space.step(DT)
+            _keep_block_inside(block)
         self._state = np.array(
             [
                 *agent.position,
@@ -254,16 +277,47 @@ class PushT(GoalEnv):
         return not bool(close)
 
     def _sample_pose(self, rng: np.random.Generator) -> Array:
-        """Agent in [50, 450]^2, block in [100, 400]^2, uniform angle; agent not touching block."""
+        """Agent in [50, 450]^2, block in [100, 400]^2, uniform angle (the reference's ranges),
+        rejecting poses where the T crosses a wall or the agent touches the T: (10,)."""
         while True:
             agent = rng.uniform(50.0, 450.0, 2)
             block = rng.uniform(100.0, 400.0, 2)
             angle = rng.uniform(0.0, TWO_PI)
-            if t_block_sdf(agent[0], agent[1], block[0], block[1], angle) > AGENT_RADIUS + 2.0:
+            corners = t_block_corners(block[0], block[1], angle)  # (8, 2)
+            inside = corners.min() > INNER[0] + 1.0 and corners.max() < INNER[1] - 1.0
+            gap = t_block_sdf(agent[0], agent[1], block[0], block[1], angle) - AGENT_RADIUS
+            if inside and gap > 2.0:
                 return np.array([*agent, *block, angle, 0, 0, 0, 0, 0], np.float64)
 
     def _sample_start_and_goal(self) -> tuple[Array, Array]:
         return self._sample_pose(self.np_random), self._sample_pose(self.np_random)
+
+
+def _keep_block_inside(block: pymunk.Body) -> None:
+    """Translate the block back inside the walls if it was squeezed into one.
+
+    A kinematic agent pushing the block against a wall asks the contact solver for the
+    impossible (both bodies have infinite mass), and pymunk resolves it by letting the block
+    sink into the wall, a few px per step, until it leaves the arena. This projection removes
+    the penetration (and the velocity into the wall) after every substep; contacts that pymunk
+    resolves on its own (penetration within the slop) are left untouched.
+    """
+    c, s = block.rotation_vector
+    px, py = block.position
+    xs = [px + c * u - s * v for u, v in _HULL]
+    ys = [py + s * u + c * v for u, v in _HULL]
+    dx = max(0.0, INNER[0] - min(xs)) - max(0.0, max(xs) - INNER[1])
+    dy = max(0.0, INNER[0] - min(ys)) - max(0.0, max(ys) - INNER[1])
+    if dx == 0.0 and dy == 0.0:
+        return
+    block.position = (px + dx, py + dy)
+    vx, vy = block.velocity
+    block.velocity = (0.0 if dx else vx, 0.0 if dy else vy)
+
+
+_HULL = ((T_BAR[0], T_BAR[1]), (T_BAR[2], T_BAR[1]), (T_BAR[2], T_BAR[3]), (T_STEM[2], T_STEM[3]),
+         (T_STEM[0], T_STEM[3]), (T_BAR[0], T_BAR[3]))  # fmt: skip
+"""Body-frame vertices of the T's convex hull (where it can touch a wall)."""
 
 
 def _rect_vertices(rect: tuple[float, float, float, float]) -> list[tuple[float, float]]:
@@ -272,23 +326,26 @@ def _rect_vertices(rect: tuple[float, float, float, float]) -> list[tuple[float,
 
 
 class PushTWeakPolicy(CollectPolicy):
-    """The weak random data policy of stable-worldmodel 0.1.1 envs/pusht (``WeakPolicy``).
+    """The weak random data policy of stable-worldmodel 0.1.1 envs/pusht (``WeakPolicy``), with
+    an approach term of ours so that the data actually moves the block.
 
-    Each step samples a relative move ``u ~ U[-1, 1]^2 * action_scale``, turns it into the PD
-    target ``agent + 100 px * u``, clips that target to ``centre +- box`` px (so the agent keeps
-    touching the block) and returns the action that reaches the clipped target, clipped to
-    ``[-1, 1]``. The reference samples at full scale (``action_scale = 1``) and centres the box
-    on the block's position (its body origin, the top middle of the bar); PROTOCOL.md measured
-    that 0.5 keeps the block's motion per 25 steps in a learnable range.
+    Reference part: each step samples a relative move ``u ~ U[-1, 1]^2 * action_scale``, turns it
+    into the PD target ``agent + 100 px * u``, clips that target to ``block position +- box`` px
+    (the block's body origin, as the reference) and returns the action that reaches the clipped
+    target, clipped to ``[-1, 1]``. The reference samples at full scale (``action_scale = 1``);
+    PROTOCOL.md measured that 0.5 keeps the block's motion per 25 steps learnable.
 
-    Options of ours (see ``block_motion_stats`` for what they do to the data):
+    Our additions (``aim_gain = 0`` and ``keep_in_arena = False`` give the reference policy):
 
-    - ``box_center="cog"`` centres the box on the block's centre of gravity instead of its
-      origin, so the box covers the whole T rather than reaching 100 px past the top of the bar;
-    - ``aim_every > 0``: every ``aim_every`` steps an aim point is drawn uniformly inside the T
-      (world-fixed once drawn) and the sampled move gets a pull ``aim_gain * (aim - agent) /
-      100 px`` toward it, so the agent presses into the block at varied (often off-centre)
-      contact points and the block both slides and turns.
+    - approach: every ``aim_every`` steps an aim point is drawn uniformly inside the T (then held
+      fixed in the world); while the agent's disc is more than ``contact_gap`` px away from the
+      block, the sampled move gets a pull ``aim_gain * (aim - agent) / 100 px`` toward it. In
+      contact the moves are the plain random ones, so the agent jiggles against the block at
+      varied contact points instead of pushing it far in one direction. Without it the agent
+      spends most steps wandering the 200 px box without touching the block (a moving fraction
+      of 9-43 % across six rollouts of 4 x 200 steps, against 31-53 % with the defaults);
+    - ``keep_in_arena``: the target is also clipped to the agent centres inside the walls, since
+      the kinematic agent can otherwise squeeze the block through a wall out of the arena.
     """
 
     name = "pusht_weak"
@@ -297,17 +354,17 @@ class PushTWeakPolicy(CollectPolicy):
         self,
         action_scale: float = 0.5,
         box: float = 100.0,
-        box_center: str = "origin",
-        aim_every: int = 0,
-        aim_gain: float = 0.2,
+        aim_every: int = 10,
+        aim_gain: float = 0.1,
+        contact_gap: float = 2.0,
+        keep_in_arena: bool = True,
     ):
-        if box_center not in ("origin", "cog"):
-            raise ValueError(f"box_center must be 'origin' or 'cog', got {box_center!r}")
         self.action_scale = float(action_scale)
         self.box = float(box)
-        self.box_center = box_center
-        self.aim_every = int(aim_every)
+        self.aim_every = max(int(aim_every), 1)
         self.aim_gain = float(aim_gain)
+        self.contact_gap = float(contact_gap)
+        self.keep_in_arena = bool(keep_in_arena)
         self._t = 0
         self._aim: Array | None = None
 
@@ -316,26 +373,28 @@ class PushTWeakPolicy(CollectPolicy):
         self._aim = None
 
     @staticmethod
-    def _to_world(s: Array, local: Array) -> Array:
-        c, si = np.cos(s[4]), np.sin(s[4])
-        return s[2:4] + np.array([c * local[0] - si * local[1], si * local[0] + c * local[1]])
-
-    def _sample_aim(self, s: Array, rng: np.random.Generator) -> Array:
+    def _sample_aim(s: Array, rng: np.random.Generator) -> Array:
+        """A uniform point inside the T posed at ``s[2:5]``, in world coordinates: (2,)."""
         areas = np.array([(r[2] - r[0]) * (r[3] - r[1]) for r in (T_BAR, T_STEM)])
         x0, y0, x1, y1 = (T_BAR, T_STEM)[int(rng.choice(2, p=areas / areas.sum()))]
-        return self._to_world(s, np.array([rng.uniform(x0, x1), rng.uniform(y0, y1)]))
+        u, v = rng.uniform(x0, x1), rng.uniform(y0, y1)
+        c, si = np.cos(s[4]), np.sin(s[4])
+        return s[2:4] + np.array([c * u - si * v, si * u + c * v])
 
     def __call__(self, env: GoalEnv, rng: np.random.Generator) -> Array:
         s = env.get_state()  # (10,)
-        agent = s[0:2]
-        centre = s[2:4] if self.box_center == "origin" else self._to_world(s, np.array(T_COG))
+        agent, block = s[0:2], s[2:4]
         move = rng.uniform(-1.0, 1.0, 2) * self.action_scale  # (2,)
-        if self.aim_every > 0:
+        if self.aim_gain > 0:
             if self._aim is None or self._t % self.aim_every == 0:
                 self._aim = self._sample_aim(s, rng)
-            move = move + self.aim_gain * (self._aim - agent) / ACTION_SCALE
+            gap = float(t_block_sdf(agent[0], agent[1], s[2], s[3], s[4])) - AGENT_RADIUS
+            if gap > self.contact_gap:
+                move = move + self.aim_gain * (self._aim - agent) / ACTION_SCALE
         self._t += 1
-        target = np.clip(agent + ACTION_SCALE * move, centre - self.box, centre + self.box)
+        target = np.clip(agent + ACTION_SCALE * move, block - self.box, block + self.box)
+        if self.keep_in_arena:
+            target = np.clip(target, ARENA[0], ARENA[1])
         return np.clip((target - agent) / ACTION_SCALE, -1.0, 1.0).astype(np.float32)
 
 

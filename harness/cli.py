@@ -16,6 +16,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import typer  # noqa: E402
 
+from harness.logs import quiet_libraries  # noqa: E402
+
 from harness.config import (  # noqa: E402
     DEFAULT_PRESET,
     PRESETS,
@@ -127,6 +129,107 @@ def show_config(env: EnvOpt = "pusht", preset: PresetOpt = DEFAULT_PRESET, set_:
         con.print(t)
 
 
+MethodOpt = Annotated[str, typer.Option("--method", help="rwm, lewm or gcidm (eval also: "
+                                        "random, noop).")]
+
+
+@app.command("train")
+@guarded
+def train_cmd(env: EnvOpt, method: MethodOpt = "rwm", preset: PresetOpt = DEFAULT_PRESET,
+              seed: Annotated[int, typer.Option("--seed", help="Training seed.")] = 0,
+              set_: SetOpt = None, runs: RunsOpt = None):
+    """Train a model (resumes an interrupted run; a finished run is not retrained)."""
+    from harness.config import METHODS
+    from harness.pipeline import ensure_model
+    from harness.runs import read_json
+    from models.train import TrainingFailed
+
+    if method not in METHODS:
+        raise UsageError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
+    cfg = _config(env, preset, set_)
+    quiet_libraries()
+    try:
+        out = ensure_model(cfg, method, seed, _runs(runs))
+    except TrainingFailed as e:
+        fail(str(e), code=1)
+    summ = read_json(out / "summary.json", {})
+    keys = [k for k in summ if k.startswith("val/")]
+    typer.echo(f"{cfg.env} {method} seed {seed}: {summ.get('steps')} steps in "
+               f"{summ.get('wall_s')} s; " + ", ".join(f"{k}={summ[k]:.4f}" for k in keys))
+    typer.echo(f"run folder: {out}")
+
+
+@app.command("eval")
+@guarded
+def eval_cmd(env: EnvOpt, method: MethodOpt = "rwm", preset: PresetOpt = DEFAULT_PRESET,
+             seed: Annotated[int | None, typer.Option("--seed", help="Training seed (default: "
+                                                      "every eval.train_seeds).")] = None,
+             set_: SetOpt = None, runs: RunsOpt = None):
+    """Evaluate a method under the protocol (trains what is missing) and print its SR."""
+    import pandas as pd
+
+    from harness.config import METHODS, REFERENCE_METHODS
+    from harness.experiments import protocol_line
+    from harness.pipeline import evaluate
+    from models.train import TrainingFailed
+    from reports.aggregate import sr_table, wide
+
+    if method not in METHODS + REFERENCE_METHODS:
+        raise UsageError(f"unknown method {method!r}; choose from "
+                         f"{', '.join(METHODS + REFERENCE_METHODS)}")
+    cfg = _config(env, preset, set_)
+    seeds = [seed] if seed is not None else list(cfg.eval.train_seeds)
+    root = _runs(runs)
+    quiet_libraries()
+    try:
+        dirs = [evaluate(cfg, method, s, root) for s in seeds]
+    except TrainingFailed as e:
+        fail(str(e), code=1)
+    df = pd.concat([pd.read_parquet(d / "episodes.parquet") for d in dirs])
+    typer.echo(protocol_line(cfg, seeds))
+    for label, hard in (("all goals", False), ("hard goals", True)):
+        typer.echo(f"SR % ({label}):")
+        typer.echo(wide(sr_table(df, hard_only=hard)).to_string())
+    for d in dirs:
+        typer.echo(f"results: {d / 'episodes.parquet'}")
+
+
+EXPERIMENTS = ("table1", "table3", "closeloop", "probes")
+
+
+@app.command("run")
+@guarded
+def run_cmd(experiment: Annotated[str, typer.Argument(help=", ".join(EXPERIMENTS))],
+            preset: PresetOpt = DEFAULT_PRESET,
+            env: Annotated[list[str] | None, typer.Option("--env", help="Restrict to these "
+                                                          "envs (repeatable).")] = None,
+            method: Annotated[list[str] | None, typer.Option("--method", help="Restrict to "
+                                                             "these methods.")] = None,
+            set_: SetOpt = None, runs: RunsOpt = None,
+            workers: Annotated[int, typer.Option(help="Parallel stage processes.")] = 2):
+    """Run an experiment end to end (collect, train, evaluate), skipping completed stages."""
+    from envs import ENVS, env_name
+    from harness.config import METHODS
+
+    if experiment not in EXPERIMENTS:
+        raise UsageError(f"unknown experiment {experiment!r}; choose from {', '.join(EXPERIMENTS)}")
+    if preset not in PRESETS:
+        raise ConfigError(f"unknown preset {preset!r}; choose from {', '.join(PRESETS)}")
+    try:
+        envs = [env_name(e) for e in (env or list(ENVS))]
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    for m in method or []:
+        if m not in METHODS:
+            raise UsageError(f"unknown method {m!r}; choose from {', '.join(METHODS)}")
+    for e in envs:  # validate overrides before any work starts
+        _config(e, preset, set_)
+    from harness.experiments import run_experiment
+
+    run_experiment(experiment, preset=preset, envs=envs, methods=list(method or METHODS),
+                   runs=_runs(runs), overrides=list(set_ or []), workers=workers)
+
+
 @bench_app.command("collect")
 @guarded
 def bench_collect(env: Annotated[list[str] | None, typer.Option("--env")] = None,
@@ -135,6 +238,23 @@ def bench_collect(env: Annotated[list[str] | None, typer.Option("--env")] = None
     from harness.bench import bench_collect as run
 
     run(envs=env, steps=steps, resolution=resolution, workers=workers)
+
+
+def _register_plugins() -> None:
+    """Commands that live in their own modules (probe, sweep, report) register themselves."""
+    import importlib
+
+    for mod in ("harness.cli_probe", "harness.cli_sweep", "harness.cli_report"):
+        try:
+            m = importlib.import_module(mod)
+        except ModuleNotFoundError as e:
+            if e.name != mod:
+                raise
+            continue
+        m.register(app, bench_app, guarded=guarded, config=_config, runs=_runs)
+
+
+_register_plugins()
 
 
 def main():  # console-script entry point

@@ -1,0 +1,156 @@
+"""The evaluation protocol (PROTOCOL.md), as one function of a frozen config.
+
+An episode starts from a dataset row with at least ``goal_offset`` env steps left in its episode;
+the simulator is set to that row's state, the goal is the same episode's state ``goal_offset``
+steps later (rendered as the goal image). The planner acts for at most ``budget`` env steps;
+success if the env's success test holds after any executed step. Episodes of a batch run in
+parallel environments with the planner (and its encoder) batched across them.
+
+The evaluator never shares mutable state with the planner: each call gets a fresh PlanContext.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from harness.config import EvalConfig
+from models.planners import PlanContext
+
+
+def sample_starts(ds, ev: EvalConfig, eval_seed: int, episodes: np.ndarray | None = None
+                  ) -> np.ndarray:
+    """Start rows for one eval seed: uniform among rows with >= goal_offset steps left (and, if
+    given, in ``episodes`` only)."""
+    rows = ds.rows_with_future(ev.goal_offset)
+    if episodes is not None:
+        rows = rows[np.isin(ds.episode[rows], episodes)]
+    if len(rows) == 0:
+        raise ValueError("no dataset row has goal_offset steps left")
+    rng = np.random.default_rng(eval_seed)
+    return np.sort(rng.choice(rows, size=ev.episodes, replace=len(rows) < ev.episodes))
+
+
+@dataclass
+class EpisodeResult:
+    success: bool
+    steps_to_success: int  # -1 when not reached
+    final_distance: float
+    hard: bool
+    wall_s: float
+    frames: list | None = None  # (H, W, 3) frames at replans, for strips
+
+
+def run_episodes(env_name: str, planner, starts: np.ndarray, goals: np.ndarray, *,
+                 resolution: int, budget: int, goal_offset: int, num_envs: int,
+                 keep_frames: int = 0, progress=None) -> list[EpisodeResult]:
+    """Run one episode per (start state, goal state) pair, ``num_envs`` at a time."""
+    from envs import make_env
+
+    fs, k = planner.frame_skip, planner.history
+    envs = [make_env(env_name, resolution=resolution) for _ in range(min(num_envs, len(starts)))]
+    a_low, a_high = envs[0].action_space.low, envs[0].action_space.high
+    noop = envs[0].noop_action()
+    results: list[EpisodeResult] = []
+    for b0 in range(0, len(starts), len(envs)):
+        t0 = time.perf_counter()
+        idx = list(range(b0, min(b0 + len(envs), len(starts))))
+        n = len(idx)
+        goal_imgs = []
+        for env, i in zip(envs, idx):
+            env.reset(options={"state": starts[i], "goal_state": goals[i]})
+            goal_imgs.append(env.goal_image.copy())
+        goal_imgs = np.stack(goal_imgs)
+        frames = [{0: env.render().copy()} for env in envs[:n]]  # env step -> frame
+        success = np.zeros(n, bool)
+        first = np.full(n, -1)
+        t = 0
+        while t < budget and not success.all():
+            act = np.flatnonzero(~success)
+            for j in act:
+                if t not in frames[j]:
+                    frames[j][t] = envs[j].render().copy()
+            hist_t = [[max(0, t - (k - 1 - m) * fs) for m in range(k - 1)]] if k > 1 else [[]]
+            history = np.stack([
+                np.stack([_frame_at(frames[j], s, envs[j]) for s in hist_t[0]])
+                if k > 1 else np.zeros((0, resolution, resolution, 3), np.uint8)
+                for j in act
+            ])
+            ctx = PlanContext(
+                pixels=np.stack([frames[j][t] for j in act]),
+                history=history,
+                goal=goal_imgs[act],
+                steps_to_goal=np.full(len(act), goal_offset - t),
+                steps_left=np.full(len(act), budget - t),
+                state=np.stack([envs[j].get_state() for j in act]),
+                goal_state=np.stack([goals[idx[j]] for j in act]),
+                action_low=a_low, action_high=a_high, noop=noop,
+            )
+            actions = np.asarray(planner.plan(ctx))  # (len(act), T, A)
+            steps = max(1, min(actions.shape[1], budget - t))
+            for s in range(steps):
+                for row, j in enumerate(act):
+                    if success[j]:
+                        continue
+                    if envs[j].advance(actions[row, s]):
+                        success[j] = True
+                        first[j] = t + s + 1
+                ts = t + s + 1
+                if ts % fs == 0 and ts < budget:
+                    for j in act:
+                        if not success[j]:
+                            frames[j][ts] = envs[j].render().copy()
+            t += steps
+        wall = (time.perf_counter() - t0) / n
+        for j, i in enumerate(idx):
+            env = envs[j]
+            hard = bool(env.is_hard_goal(starts[i], goals[i]))
+            keep = None
+            if len(results) < keep_frames:
+                keep = [frames[j][s] for s in sorted(frames[j])][:10] + [goal_imgs[j]]
+            results.append(EpisodeResult(bool(success[j]), int(first[j]),
+                                         float(env.goal_distance()), hard, wall, keep))
+        if progress:
+            progress(len(results))
+    for env in envs:
+        env.close()
+    return results
+
+
+def _frame_at(frames: dict, t: int, env) -> np.ndarray:
+    """The stored frame at env step t, or the newest one before it."""
+    if t in frames:
+        return frames[t]
+    earlier = [s for s in frames if s <= t]
+    return frames[max(earlier)] if earlier else env.render()
+
+
+def write_strip(path: Path, episodes: list[list[np.ndarray]], successes: list[bool]) -> None:
+    """A strip image: one row per episode, frames at replans then the goal (blue border);
+    the row's last frame border is green on success, red on failure."""
+    from PIL import Image
+
+    if not episodes:
+        return
+    res = episodes[0][0].shape[0]
+    pad = max(2, res // 16)
+    cols = max(len(e) for e in episodes)
+    canvas = np.full(((res + 2 * pad) * len(episodes), (res + 2 * pad) * cols, 3), 255, np.uint8)
+    for r, (frames, ok) in enumerate(zip(episodes, successes)):
+        for c, fr in enumerate(frames):
+            colour = (40, 90, 220) if c == len(frames) - 1 else (
+                (40, 170, 60) if ok else (200, 50, 50)) if c == len(frames) - 2 else (60, 60, 60)
+            y, x = r * (res + 2 * pad), c * (res + 2 * pad)
+            canvas[y: y + res + 2 * pad, x: x + res + 2 * pad] = colour
+            canvas[y + pad: y + pad + res, x + pad: x + pad + res] = fr
+    scale = max(1, 96 // res)
+    img = Image.fromarray(canvas)
+    if scale > 1:
+        img = img.resize((img.width * scale, img.height * scale), Image.NEAREST)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp.png")
+    img.save(tmp)
+    tmp.replace(path)
