@@ -244,7 +244,8 @@ def _register_plugins() -> None:
     """Commands that live in their own modules (probe, sweep, report) register themselves."""
     import importlib
 
-    for mod in ("harness.cli_probe", "harness.cli_sweep", "harness.cli_report"):
+    for mod in ("harness.cli_bench", "harness.cli_probe", "harness.cli_sweep",
+                "harness.cli_report"):
         try:
             m = importlib.import_module(mod)
         except ModuleNotFoundError as e:
