@@ -140,10 +140,12 @@ class TrajectoryDataset:
                 raise DatasetError(f"{path}: not a valid Arrow file ({e})") from None
             if table.num_rows != entry["rows"]:
                 raise DatasetError(f"{path}: {table.num_rows} rows != {entry['rows']}")
-            pix = table.column("pixels").combine_chunks()
+            col = table.column("pixels")
+            pix = col.chunk(0) if col.num_chunks == 1 else col.combine_chunks()
             buf = pix.buffers()[1]
             arr = np.frombuffer(buf, dtype=np.uint8, count=table.num_rows * res * res * 3,
                                 offset=pix.offset * res * res * 3)
+            arr.flags.writeable = False
             self._pixels.append(arr.reshape(table.num_rows, res, res, 3))  # zero-copy view
             for k in small:
                 col = table.column(k).combine_chunks()

@@ -103,7 +103,9 @@ def t_block_sdf(px: Array, py: Array, bx: float, by: float, angle: float) -> Arr
 def t_block_corners(bx: float, by: float, angle: float) -> Array:
     """World corners of the two rectangles of the T posed at ``(bx, by, angle)``: (8, 2)."""
     c, s = np.cos(angle), np.sin(angle)
-    uv = np.array([(u, v) for (x0, y0, x1, y1) in (T_BAR, T_STEM) for u in (x0, x1) for v in (y0, y1)])
+    uv = np.array(
+        [(u, v) for (x0, y0, x1, y1) in (T_BAR, T_STEM) for u in (x0, x1) for v in (y0, y1)]
+    )
     return np.stack([bx + c * uv[:, 0] - s * uv[:, 1], by + s * uv[:, 0] + c * uv[:, 1]], axis=1)
 
 
@@ -112,8 +114,9 @@ class PushT(GoalEnv):
 
     Facts kept from the reference (default variation values):
 
-    - 512 x 512 px world with four static wall segments (5..506 px, radius 2);
-    - agent: kinematic pymunk disc of radius 15 (0.375 * scale 40), driven by a PD controller
+    - 512 x 512 px world with four static wall segments (5..506 px, radius 2; drawn LightGray);
+    - agent: kinematic pymunk disc of radius 15 (0.375 * scale 40; it does not collide with the
+      walls and can leave the arena), driven by a PD controller
       ``a = k_p (target - p) + k_v (0 - v)`` with ``k_p = 100, k_v = 20``; the target is
       ``agent position + 100 px * action`` (relative actions, ``Box(-1, 1, (2,))``), fixed for
       the env step; ``dt = 0.01`` with 10 physics substeps per env step (10 Hz control);
@@ -133,10 +136,16 @@ class PushT(GoalEnv):
 
     - the simulator is rebuilt from the state vector at the start of every env step, so a step
       is a pure function of the 10-d state (``set_state`` reproduces a trajectory bit for bit);
-      the price is that the contact solver is not warm-started across env steps;
+      the price is that the contact solver is not warm-started across env steps (agent-block
+      penetration statistics under the data policy were the same with a persistent space);
     - ``set_state`` does not run an extra physics substep (the reference's ``_set_state`` does);
-    - sampled poses never put the T across a wall (the reference's ranges allow it, and the
-      physics then ejects the block from the arena) nor the agent on the T (a TODO there);
+    - the block cannot leave the arena: the walls collide as thick slabs with the segments'
+      inner faces (x, y in ``[7, 504]``), and after every substep a block that the kinematic
+      agent squeezed into a wall is translated back inside (``_keep_block_inside``). In the
+      reference a pushed block sinks through the 4 px wall segments and leaves the arena
+      (without the projection, 26 % of the weak policy's steps had the block > 1 px in a wall);
+    - sampled poses never put the T across a wall (the reference's ranges allow it) nor the
+      agent on the T (a TODO there);
     - rendering is our own antialiased numpy rasteriser drawn directly at ``resolution`` (the
       reference draws with pygame at 512 px and resizes with cv2); the agent is drawn over the
       block; the reference's fixed green goal marker is off by default (``render_goal_marker``).

@@ -108,7 +108,9 @@ class Canvas:
         ``c, s = cos(angle), sin(angle)`` (pymunk's ``Body.local_to_world``).
         """
         c, s = float(np.cos(angle)), float(np.sin(angle))
-        corners = np.array([(u, v) for (x0, y0, x1, y1) in rects for u in (x0, x1) for v in (y0, y1)])
+        corners = np.array(
+            [(u, v) for (x0, y0, x1, y1) in rects for u in (x0, x1) for v in (y0, y1)]
+        )
         wx = x + c * corners[:, 0] - s * corners[:, 1]  # (4 * n_rects,)
         wy = y + s * corners[:, 0] + c * corners[:, 1]
         rows, cols = self._span(wy.min(), wy.max()), self._span(wx.min(), wx.max())
@@ -126,7 +128,12 @@ class Canvas:
         self._blend(img, rows, cols, self._coverage_from_sdf(sdf), color)
 
     def stroke_segment(
-        self, img: Array, a: tuple[float, float], b: tuple[float, float], radius: float, color: Color
+        self,
+        img: Array,
+        a: tuple[float, float],
+        b: tuple[float, float],
+        radius: float,
+        color: Color,
     ) -> None:
         """A capsule: all points within ``radius`` of the segment ``a``-``b`` (a pymunk Segment)."""
         ax, ay = a

@@ -210,20 +210,17 @@ class TwoRoom(GoalEnv):
 
 
 class TwoRoomNoisyExpert(CollectPolicy):
-    """Noisy goal-reaching data policy for TwoRoom (after stable-worldmodel 0.1.1
-    envs/two_room ``ExpertPolicy``: unit direction to a waypoint, Gaussian action noise, clip).
+    """Noisy goal-reaching data policy for TwoRoom (stable-worldmodel 0.1.1 envs/two_room
+    ``ExpertPolicy``, plus random targets and random actions of ours).
 
     At reset, and whenever the current target is reached (within ``reach_tol`` px) or pursued
     for ``patience`` steps, a new target is drawn uniformly among the free positions of either
-    room. If the target is in the other room, the waypoint is the door entry point (in front of
-    the door, on the agent's side), then the exit point on the other side once the agent is at
-    the entry or inside the doorway; otherwise it is the target. The action is the unit vector
-    toward the waypoint plus ``N(0, noise^2)`` per component; with probability ``random_prob``
-    it is replaced by a uniform random action instead; it is clipped to ``[-1, 1]``.
-
-    The reference expert heads for the door centre and switches to the target within 10.5 px of
-    it, which stalls when the target lies far up or down the other room (the clamp at the
-    wall's edge sends the agent back); the entry/exit points avoid that.
+    room. The waypoint is the reference expert's: if the target is in the other room, the door
+    centre until the agent is within ``door_tol`` px of it (3 * scale 3.5 in the reference), then
+    the target; otherwise the target. The action is the unit vector toward the waypoint plus
+    ``N(0, noise^2)`` per component (the reference's ``action_noise``); with probability
+    ``random_prob`` it is replaced by a uniform random action instead; it is clipped to
+    ``[-1, 1]``.
     """
 
     name = "tworoom_noisy_expert"
@@ -234,13 +231,13 @@ class TwoRoomNoisyExpert(CollectPolicy):
         random_prob: float = 0.1,
         reach_tol: float = 8.0,
         patience: int = 150,
-        door_offset: float = 4.0,
+        door_tol: float = 10.5,
     ):
         self.noise = float(noise)
         self.random_prob = float(random_prob)
         self.reach_tol = float(reach_tol)
         self.patience = int(patience)
-        self.door_offset = float(door_offset)
+        self.door_tol = float(door_tol)
         self._target: Array | None = None
         self._age = 0
 
@@ -252,15 +249,8 @@ class TwoRoomNoisyExpert(CollectPolicy):
         """Where to head next from ``pos`` to reach ``target``: (2,)."""
         if env.room(pos) == env.room(target):
             return target
-        d = 1.0 if env.room(target) == 1 else -1.0  # direction of the crossing along x
-        reach = WALL_THICKNESS // 2 + env.agent_radius + self.door_offset
-        entry = np.array([env.wall_x - d * reach, env.door_center])
-        exit_ = np.array([env.wall_x + d * reach, env.door_center])
-        left, right = env.wall_band
-        in_doorway = left < pos[0] < right
-        if in_doorway or np.linalg.norm(entry - pos) < env.speed:
-            return exit_
-        return entry
+        door = np.array([env.wall_x, env.door_center])
+        return door if np.linalg.norm(door - pos) > self.door_tol else target
 
     def __call__(self, env: GoalEnv, rng: np.random.Generator) -> Array:
         pos = env.get_state()  # (2,)

@@ -16,8 +16,6 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import typer  # noqa: E402
 
-from harness.logs import quiet_libraries  # noqa: E402
-
 from harness.config import (  # noqa: E402
     DEFAULT_PRESET,
     PRESETS,
@@ -25,6 +23,7 @@ from harness.config import (  # noqa: E402
     apply_overrides,
     make_config,
 )
+from harness.logs import quiet_libraries  # noqa: E402
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Reproduce the Representation World Model paper: collect, train, "

@@ -236,12 +236,14 @@ def _preset_sections(preset: str, env: str) -> dict[str, dict[str, Any]]:
             "probe": dict(hidden=16, batch_size=64),
         }
     if preset == "quick":
-        data = dict(episodes=100, episode_steps=200, resolution=64, workers=2)
-        train = dict(max_steps=1500, batch_size=128, lr=5e-4 if env != "reacher" else 3e-4)
+        data = dict(episodes=200, episode_steps=200, resolution=64, workers=2)
+        # Reacher: the paper's 5e-5 is for 10 epochs of a large dataset; 800 steps need more.
+        train = dict(max_steps=800, batch_size=64, val_every=200,
+                     lr=5e-4 if env != "reacher" else 3e-4)
         if env == "cube":
-            # OGBench's arm meshes render at ~17 frames/s here: a smaller dataset keeps the
-            # collection near 10 minutes on 2 cores.
-            data.update(episodes=30)
+            # OGBench's arm meshes render at ~20 frames/s here: a smaller dataset keeps the
+            # collection near 4 minutes on 2 cores.
+            data.update(episodes=50)
         return {
             "data": data,
             "train": train,

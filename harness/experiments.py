@@ -14,8 +14,15 @@ from pathlib import Path
 
 import pandas as pd
 
-from harness.config import METHODS, REFERENCE_METHODS, Config, apply_overrides, make_config
-from harness.config import from_dict, to_dict
+from harness.config import (
+    METHODS,
+    REFERENCE_METHODS,
+    Config,
+    apply_overrides,
+    from_dict,
+    make_config,
+    to_dict,
+)
 from harness.progress import Bar, console
 from harness.runs import dataset_dir, eval_dir, model_dir, read_json, write_json
 

@@ -6,8 +6,9 @@ returned actions (all of them, or until success or the budget ends) before calli
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable, Protocol
+from typing import Protocol
 
 import numpy as np
 import torch

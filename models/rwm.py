@@ -27,8 +27,6 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from models.encoders import Encoder
-
 
 class IDM(nn.Module):
     """3-layer MLP: (k history latents, next latent) -> one action block (frame_skip * A)."""

@@ -134,6 +134,10 @@ def train(cfg: Config, method: str, seed: int, ds, out: Path, *, extra: dict | N
     t0 = time.perf_counter()
     try:
         trainer.fit(module, datamodule=dm, ckpt_path=str(resume) if resume else None)
+    except SystemExit:  # Lightning turns Ctrl-C into sys.exit(1) after its checkpoint callback
+        if trainer.interrupted:
+            raise KeyboardInterrupt from None
+        raise
     except FloatingPointError as e:
         write_json(out / "status.json", {"state": "failed", "error": str(e)})
         raise TrainingFailed(f"{method} on {cfg.env} (seed {seed}) diverged: {e}; "

@@ -1,0 +1,128 @@
+"""Dataset: round trip, determinism, frame-skip blocks, corruption detection, interruption."""
+
+import json
+
+import numpy as np
+import pytest
+
+from envs.collect import collect
+from envs.dataset import MANIFEST, DatasetError, SegmentView, TrajectoryDataset
+
+EPISODES, STEPS, RES = 4, 30, 32
+
+
+def _collect(path, workers=1, seed=0):
+    return collect("tworoom", path, episodes=EPISODES, episode_steps=STEPS, resolution=RES,
+                   seed=seed, workers=workers, episodes_per_shard=2)
+
+
+@pytest.fixture(scope="module")
+def ds_path(tmp_path_factory):
+    return _collect(tmp_path_factory.mktemp("ds") / "tworoom")
+
+
+def test_round_trip(ds_path):
+    ds = TrajectoryDataset(ds_path, env_id="rwm/TwoRoom-v0")
+    assert len(ds) == EPISODES * (STEPS + 1)
+    assert ds.pixels(np.arange(3)).shape == (3, RES, RES, 3)
+    assert ds.pixels(np.arange(3)).dtype == np.uint8
+    assert list(ds.episodes) == list(range(EPISODES))
+    assert ds.last.sum() == EPISODES
+    m = json.loads((ds_path / MANIFEST).read_text())
+    assert m["rows"] == len(ds) and m["env_steps"] == EPISODES * STEPS
+    assert m["policy"] == "tworoom_noisy_expert"
+    # re-rendering a stored state reproduces the stored image
+    from envs import make_env
+
+    env = make_env("tworoom", resolution=RES)
+    env.set_state(ds.state[7])
+    assert np.array_equal(env.render(), ds.pixels([7])[0])
+
+
+def test_pixels_are_memory_mapped(ds_path):
+    import pyarrow as pa
+
+    before = pa.total_allocated_bytes()
+    ds = TrajectoryDataset(ds_path)
+    pixel_bytes = sum(p.nbytes for p in ds._pixels)
+    # the pixel arrays are views of the mapped files, not copies in Arrow's memory pool
+    assert pa.total_allocated_bytes() - before < pixel_bytes / 4
+    assert not ds._pixels[0].flags.owndata and not ds._pixels[0].flags.writeable
+
+
+def test_same_seed_same_data_any_workers(ds_path, tmp_path):
+    other = _collect(tmp_path / "b", workers=2)
+    a, b = TrajectoryDataset(ds_path), TrajectoryDataset(other)
+    assert a.content_hash == b.content_hash
+    assert np.array_equal(a.state, b.state)
+    c = TrajectoryDataset(_collect(tmp_path / "c", seed=1))
+    assert not np.array_equal(a.state, c.state)
+
+
+def test_frame_skip_blocks(ds_path):
+    ds = TrajectoryDataset(ds_path)
+    fs, L, k = 5, 3, 3
+    view = SegmentView(ds, fs, L, k)
+    # every anchor's segment stays inside its episode
+    assert np.all(view.anchors + L * fs <= ds.ep_last[view.anchors])
+    r = view.anchors[:1]
+    rows = view.frame_rows(r)[0]
+    assert list(rows[k - 1:]) == [r[0] + j * fs for j in range(L + 1)]
+    assert rows[0] == max(ds.ep_first[r[0]], r[0] - 2 * fs)  # history clamped to episode start
+    blocks = view.action_blocks(r)[0]  # (L, fs*A)
+    assert blocks.shape == (L, fs * 2)
+    np.testing.assert_array_equal(blocks[1].reshape(fs, 2), ds.action[r[0] + fs: r[0] + 2 * fs])
+
+
+def test_truncated_shard_is_an_error(ds_path, tmp_path):
+    import shutil
+
+    bad = tmp_path / "bad"
+    shutil.copytree(ds_path, bad)
+    shard = sorted(bad.glob("shard-*.arrow"))[0]
+    shard.write_bytes(shard.read_bytes()[:-100])
+    with pytest.raises(DatasetError, match="truncated"):
+        TrajectoryDataset(bad)
+
+
+def test_corrupted_shard_is_an_error(ds_path, tmp_path):
+    import shutil
+
+    bad = tmp_path / "bad"
+    shutil.copytree(ds_path, bad)
+    shard = sorted(bad.glob("shard-*.arrow"))[1]
+    data = bytearray(shard.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    shard.write_bytes(bytes(data))
+    with pytest.raises(DatasetError, match="checksum"):
+        TrajectoryDataset(bad)
+
+
+def test_mismatched_env_and_missing_manifest(ds_path, tmp_path):
+    with pytest.raises(DatasetError, match="not rwm/PushT-v0"):
+        TrajectoryDataset(ds_path, env_id="rwm/PushT-v0")
+    with pytest.raises(DatasetError, match="no manifest"):
+        TrajectoryDataset(tmp_path)
+
+
+def test_interrupted_collection_is_not_complete_and_resumes(ds_path, tmp_path, monkeypatch):
+    import envs.collect as col
+
+    out = tmp_path / "ds"
+    calls = {"n": 0}
+    real = col._collect_shard
+
+    def flaky(args):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt
+        return real(args)
+
+    monkeypatch.setattr(col, "_collect_shard", flaky)
+    with pytest.raises(KeyboardInterrupt):
+        _collect(out)
+    assert not out.exists()  # nothing that looks complete
+    assert len(list(out.with_name("ds.partial").glob("shard-*.arrow"))) == 1
+    monkeypatch.setattr(col, "_collect_shard", real)
+    _collect(out)
+    assert TrajectoryDataset(out).content_hash == TrajectoryDataset(ds_path).content_hash

@@ -1,0 +1,225 @@
+"""PushT: gymnasium contract, exact state restore, success test, data policy moves the block."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from envs import make_env, make_policy
+from envs.pusht import (
+    ANGLE_TOL,
+    INNER,
+    STATE_DIM,
+    PushT,
+    PushTWeakPolicy,
+    block_motion_stats,
+    t_block_corners,
+)
+
+R = 32  # default resolution of these tests (small: fast)
+N_STEPS = 20
+
+
+def _goal(**kw) -> np.ndarray:
+    """A full state with the block in the middle of the arena, overridable by name."""
+    s = dict(agent_x=150.0, agent_y=400.0, block_x=256.0, block_y=200.0, block_angle=1.0)
+    s.update(kw)
+    return np.array([*s.values(), 0, 0, 0, 0, 0], np.float64)  # (10,)
+
+
+def _rollout(env: PushT, seed: int, n: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """States and pixel observations of ``n`` steps under seeded uniform actions."""
+    obs, _ = env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    states, images = [env.get_state()], [obs["pixels"]]
+    for _ in range(n):
+        obs, *_ = env.step(rng.uniform(-1, 1, 2).astype(np.float32))
+        states.append(env.get_state())
+        images.append(obs["pixels"])
+    return states, images
+
+
+def test_check_env():
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        # The base class declares proprio as an unbounded Box on purpose.
+        warnings.filterwarnings("ignore", message=".*infinity.*")
+        check_env(PushT(resolution=R), skip_render_check=True)
+
+
+@pytest.mark.parametrize("res", [64, 32])
+def test_observation_shapes(res):
+    env = PushT(resolution=res)
+    obs, info = env.reset(seed=0)
+    obs2, reward, terminated, truncated, info2 = env.step(env.action_space.sample())
+    for o in (obs, obs2):
+        assert o["pixels"].shape == o["goal"].shape == (res, res, 3)
+        assert o["pixels"].dtype == o["goal"].dtype == np.uint8
+        assert o["proprio"].shape == (4,) and o["proprio"].dtype == np.float32
+        assert env.observation_space.contains(o)
+    assert info2["state"].shape == (STATE_DIM,) and isinstance(info2["success"], bool)
+    assert env.probe_state().shape == (PushT.spec_info.probe_state_dim,)
+
+
+def test_registry_builds_env_and_policy():
+    env = make_env("rwm/PushT-v0", resolution=R)
+    assert isinstance(env, PushT) and env.resolution == R
+    pol = make_policy("pusht")
+    assert isinstance(pol, PushTWeakPolicy) and pol.name == "pusht_weak"
+    assert (pol.action_scale, pol.box) == (0.5, 100.0)
+
+
+def test_determinism():
+    s1, i1 = _rollout(PushT(resolution=R), seed=3, n=N_STEPS)
+    s2, i2 = _rollout(PushT(resolution=R), seed=3, n=N_STEPS)
+    for a, b in zip(s1, s2, strict=True):
+        np.testing.assert_array_equal(a, b)
+    for a, b in zip(i1, i2, strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_set_state_reproduces_simulation_exactly():
+    # Start with the agent touching the block so that contacts are part of the trajectory.
+    env = PushT(resolution=R)
+    start = _goal(agent_x=256.0, agent_y=170.0, block_angle=0.3)
+    env.reset(options={"state": start})
+    rng = np.random.default_rng(0)
+    actions = [np.clip(np.array([0.0, 0.6]) + rng.normal(0, 0.3, 2), -1, 1) for _ in range(30)]
+    states = []
+    for a in actions:
+        env.step(a.astype(np.float32))
+        states.append(env.get_state())
+    assert np.linalg.norm(states[-1][2:4] - start[2:4]) > 5.0  # the block was pushed
+
+    k = 10
+    other = PushT(resolution=R)
+    other.reset(seed=1)
+    other.set_state(states[k])
+    np.testing.assert_array_equal(other.get_state(), states[k])
+    env.set_state(states[k])
+    np.testing.assert_array_equal(other.render(), env.render())
+    for a, expected in zip(actions[k + 1 :], states[k + 1 :], strict=True):
+        other.step(a.astype(np.float32))
+        np.testing.assert_array_equal(other.get_state(), expected)
+
+
+def test_goal_image_is_render_of_goal_state():
+    env = PushT(resolution=R)
+    start, goal = _goal(), _goal(block_x=300.0, block_angle=2.0)
+    obs, _ = env.reset(options={"state": start, "goal_state": goal})
+    np.testing.assert_array_equal(env.get_state(), start)  # set_goal restored the state
+    ref = PushT(resolution=R)
+    ref.set_state(goal)
+    np.testing.assert_array_equal(obs["goal"], ref.render())
+    assert not np.array_equal(obs["goal"], obs["pixels"])
+
+
+@pytest.mark.parametrize(
+    ("offset", "expected"),
+    [
+        (dict(), True),
+        (dict(block_x=256.0 + 19.9), True),
+        (dict(block_x=256.0 + 20.1), False),
+        (dict(agent_x=150.0 + 12.0, block_y=200.0 + 15.0), True),  # norm 19.2 over agent+block
+        (dict(agent_x=150.0 + 12.0, block_y=200.0 + 17.0), False),  # norm 20.8
+        (dict(block_angle=1.0 + ANGLE_TOL - 1e-3), True),
+        (dict(block_angle=1.0 - ANGLE_TOL - 1e-3), False),
+    ],
+)
+def test_success_test(offset, expected):
+    env = PushT(resolution=R)
+    goal = _goal()
+    env.reset(options={"state": _goal(**offset), "goal_state": goal})
+    assert env.is_success() is expected
+    assert env._info()["success"] is expected
+    cur = env.get_state()
+    assert env.goal_distance() == pytest.approx(np.linalg.norm(cur[:4] - goal[:4]))
+
+
+def test_success_angle_wraps():
+    env = PushT(resolution=R)
+    start, goal = _goal(block_angle=2 * np.pi - 0.1), _goal(block_angle=0.1)
+    env.reset(options={"state": start, "goal_state": goal})
+    assert env.is_success()  # 0.2 rad apart across 0
+    assert 0.0 <= env.get_state()[4] < 2 * np.pi
+
+
+@pytest.mark.parametrize(
+    ("goal_kw", "hard"),
+    [
+        (dict(agent_x=400.0, agent_y=100.0), False),  # only the agent must move
+        (dict(block_x=256.0 + 10.0, block_angle=1.1), False),  # already within tolerance
+        (dict(block_x=256.0 + 25.0), True),
+        (dict(block_angle=1.0 + np.pi / 6), True),
+    ],
+)
+def test_is_hard_goal(goal_kw, hard):
+    env = PushT(resolution=R)
+    assert env.is_hard_goal(_goal(), _goal(**goal_kw)) is hard
+
+
+@pytest.mark.parametrize(
+    ("agent", "block", "action"),
+    [
+        ((130.0, 130.0), (90.0, 8.0, 0.0), (-1.0, -1.0)),  # into the top-left corner
+        ((256.0, 100.0), (256.0, 8.0, 0.0), (0.0, -1.0)),  # straight into the top wall
+        ((200.0, 60.0), (30.0, 200.0, np.pi / 2), (-1.0, 0.0)),  # into the left wall
+    ],
+)
+def test_block_cannot_be_squeezed_out_of_the_arena(agent, block, action):
+    # The kinematic agent drives the block into a wall and then passes through it.
+    env = PushT(resolution=R)
+    bx, by, ba = block
+    start = _goal(agent_x=agent[0], agent_y=agent[1], block_x=bx, block_y=by, block_angle=ba)
+    env.reset(options={"state": start})
+    for _ in range(40):
+        env.step(np.array(action, np.float32))
+        corners = t_block_corners(*env.get_state()[2:5])  # (8, 2)
+        assert corners.min() >= INNER[0] - 1e-6 and corners.max() <= INNER[1] + 1e-6
+
+
+def test_sampled_poses_are_valid():
+    env = PushT(resolution=R)
+    for seed in range(10):
+        env.reset(seed=seed)
+        for s in (env.get_state(), env.goal_state):
+            corners = t_block_corners(*s[2:5])
+            assert corners.min() > INNER[0] and corners.max() < INNER[1]
+            assert 50 <= s[0] <= 450 and 50 <= s[1] <= 450
+
+
+def test_policy_actions_in_box_and_block_moves():
+    env, pol = PushT(resolution=R), PushTWeakPolicy()
+    rng = np.random.default_rng(0)
+    states, episode = [], []
+    for ep in range(2):
+        env.reset(seed=ep)
+        pol.reset(env, rng)
+        for _ in range(150):
+            states.append(env.get_state())
+            episode.append(ep)
+            a = pol(env, rng)
+            assert a.shape == (2,) and a.dtype == np.float32
+            assert np.all(a >= -1.0) and np.all(a <= 1.0)
+            env.step(a)
+    stats = block_motion_stats(np.array(states), np.array(episode))
+    assert stats["moving_fraction"] >= 0.3, stats
+    assert 5.0 < stats["mean_disp_px_25"] < 150.0, stats
+    assert stats["mean_rot_rad_25"] > 0.02, stats
+
+
+def test_block_motion_stats_on_synthetic_states():
+    # Episode 0: the block moves 1 px per step; episode 1: it turns by 0.02 rad per step.
+    n = 30
+    s0 = np.zeros((n, STATE_DIM))
+    s0[:, 2] = np.arange(n)
+    s1 = np.zeros((n, STATE_DIM))
+    s1[:, 2] = 1000.0  # a jump across the boundary must not count
+    s1[:, 4] = (2 * np.pi - 0.2 + 0.02 * np.arange(n)) % (2 * np.pi)  # wraps through 0
+    stats = block_motion_stats(np.concatenate([s0, s1]), np.repeat([0, 1], n), offset=25)
+    assert stats["moving_fraction"] == pytest.approx(1.0)
+    assert stats["mean_disp_px_25"] == pytest.approx(12.5)  # 5 pairs of 25 px, 5 pairs of 0 px
+    assert stats["mean_rot_rad_25"] == pytest.approx(0.25)
