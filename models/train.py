@@ -125,7 +125,8 @@ def train(cfg: Config, method: str, seed: int, ds, out: Path, *, extra: dict | N
         max_steps=total, max_epochs=-1, precision=t.precision, gradient_clip_val=t.grad_clip,
         accelerator="auto", devices=1, logger=CSVLogger(out, name="", version=""),
         callbacks=[ckpt, interrupt], val_check_interval=val_every,
-        check_val_every_n_epoch=None, num_sanity_val_steps=0, log_every_n_steps=10,
+        check_val_every_n_epoch=None, num_sanity_val_steps=0,
+        log_every_n_steps=max(1, min(10, total // 20)),
         enable_progress_bar=sys.stderr.isatty(), enable_model_summary=False,
         default_root_dir=out,
     )

@@ -1,0 +1,142 @@
+"""Planning latency of RWM, LeWM (CEM) and GC-IDM, measured in one run on one encoder size.
+
+Latency does not depend on the weights, so the modules are built untrained from the preset's
+config (no dataset, no training) and fed PlanContexts of random images. For each method and for
+a batch of 1 episode and of ``episodes_batch`` episodes this measures the wall time of one
+``planner.plan(ctx)`` call (median over ``repeats`` calls after one warm-up call) and divides it
+by the env steps that call's plan executes (the length of the returned action sequence: RWM
+``plan.h``, LeWM ``cem_receding * frame_skip``, GC-IDM 1). Ratios are against RWM at the same
+batch size, measured in the same process.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from rich.console import Console
+from rich.table import Table
+
+from harness.config import Config, make_config, to_dict
+from models.planners import PlanContext
+
+console = Console()
+if not console.is_terminal:  # piped or captured: rich would wrap the table at 80 columns
+    console = Console(width=120)
+
+
+def _context(cfg: Config, n: int, history: int, a_low, a_high, noop, rng) -> PlanContext:
+    """A PlanContext of ``n`` episodes with random images, at the start of an episode."""
+    res = cfg.data.resolution
+
+    def img(*lead):
+        return rng.integers(0, 256, (*lead, res, res, 3), dtype=np.uint8)
+
+    return PlanContext(
+        pixels=img(n), history=img(n, max(0, history - 1)), goal=img(n),
+        steps_to_goal=np.full(n, cfg.eval.goal_offset), steps_left=np.full(n, cfg.eval.budget),
+        state=np.zeros((n, 1), np.float32), goal_state=np.zeros((n, 1), np.float32),
+        action_low=a_low, action_high=a_high, noop=noop,
+    )
+
+
+def _planners(cfg: Config, action_dim: int, device: str) -> list[tuple[str, object]]:
+    from models.gcidm import GCIDMModule, gcidm_planner
+    from models.lewm import LeWMModule, cem_planner
+    from models.lit import RWMModule
+    from models.planners import rwm_planner
+
+    kw = dict(model=to_dict(cfg.model), train=to_dict(cfg.train),
+              resolution=cfg.data.resolution, action_dim=action_dim, total_steps=1)
+    torch.manual_seed(0)
+    rwm = RWMModule(**kw)
+    lewm = LeWMModule(**kw)
+    gcidm = GCIDMModule(**kw, lewm_hparams=dict(lewm.hparams))
+    p = cfg.plan
+    return [
+        (f"RWM h={p.h}", rwm_planner(rwm, h=p.h, horizon=p.horizon, device=device)),
+        (f"LeWM CEM {p.cem_samples}x{p.cem_iters}", cem_planner(lewm, p, seed=0, device=device)),
+        ("GC-IDM", gcidm_planner(gcidm, p, device=device)),
+    ]
+
+
+def _time(planner, ctx: PlanContext, repeats: int, device: str) -> tuple[float, float, int]:
+    """(median wall seconds per plan call, median process CPU seconds per call, env steps the
+    plan executes). CPU time is the robust figure on a shared machine with one torch thread;
+    wall time is the latency."""
+    sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
+    steps = int(np.asarray(planner.plan(ctx)).shape[1])  # warm-up
+    wall, cpu = [], []
+    for _ in range(max(1, repeats)):
+        sync()
+        t0, c0 = time.perf_counter(), time.process_time()
+        planner.plan(ctx)
+        sync()
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return float(np.median(wall)), float(np.median(cpu)), steps
+
+
+def bench_plan(env: str = "tworoom", preset: str = "quick", episodes_batch: int = 10,
+               repeats: int = 5, runs: Path | None = None, *, cfg: Config | None = None,
+               device: str = "cpu", threads: int = 0) -> list[dict]:
+    """Measure and print latency per replan and per executed env step; return the rows.
+
+    ``cfg`` (default ``make_config(preset, env)``) may carry overrides; ``threads`` > 0 sets
+    torch's thread count; with ``runs`` the rows are also written to
+    ``runs/bench/plan-<env>-<preset>.json``.
+    """
+    from envs import make_env
+
+    cfg = cfg or make_config(preset, env)
+    if threads > 0:
+        torch.set_num_threads(threads)
+    e = make_env(cfg.env, resolution=cfg.data.resolution)
+    a_low, a_high = e.action_space.low, e.action_space.high
+    noop, action_dim = e.noop_action(), int(np.prod(e.action_space.shape))
+    e.close()
+    planners = _planners(cfg, action_dim, device)
+    rng = np.random.default_rng(0)
+    rows: list[dict] = []
+    for n in sorted({1, max(1, episodes_batch)}):
+        base = None
+        for label, planner in planners:
+            ctx = _context(cfg, n, planner.history, a_low, a_high, noop, rng)
+            with torch.inference_mode():
+                sec, cpu, steps = _time(planner, ctx, repeats, device)
+            per_step = sec / steps
+            if base is None:
+                base = (sec, per_step)
+            rows.append({"method": label, "batch": n, "replan_ms": 1e3 * sec,
+                         "replan_cpu_ms": 1e3 * cpu,
+                         "env_steps_per_replan": steps, "ms_per_env_step": 1e3 * per_step,
+                         "replan_x_rwm": sec / base[0], "env_step_x_rwm": per_step / base[1]})
+    m, p = cfg.model, cfg.plan
+    title = (f"planning latency, {cfg.env} {cfg.preset}: {m.encoder} {cfg.data.resolution} px, "
+             f"latent {m.latent_dim}, CEM {p.cem_samples}x{p.cem_iters} top {p.cem_topk} "
+             f"horizon {p.cem_horizon}, {device}, {torch.get_num_threads()} threads, median of "
+             f"{repeats}")
+    t = Table(title=title)
+    t.add_column("method", no_wrap=True)
+    for c in ("episodes", "ms/replan", "cpu ms/replan", "steps/replan", "ms/env step",
+              "replan/RWM", "step/RWM"):
+        t.add_column(c, justify="right")
+    for r in rows:
+        t.add_row(r["method"], str(r["batch"]), f"{r['replan_ms']:.2f}",
+                  f"{r['replan_cpu_ms']:.2f}",
+                  str(r["env_steps_per_replan"]), f"{r['ms_per_env_step']:.3f}",
+                  f"{r['replan_x_rwm']:.1f}x", f"{r['env_step_x_rwm']:.1f}x")
+    console.print(t)
+    console.print("ms/env step = ms/replan / env steps the replan executes (for the whole batch "
+                  "of episodes); ratios (of wall time) against RWM at the same batch size; cpu "
+                  "ms = process CPU time (all threads), the robust figure on a busy machine.")
+    if runs is not None:
+        from harness.runs import write_json
+
+        out = Path(runs) / "bench" / f"plan-{cfg.env}-{cfg.preset}.json"
+        out.parent.mkdir(parents=True, exist_ok=True)
+        write_json(out, {"config": to_dict(cfg), "device": device,
+                         "threads": torch.get_num_threads(), "repeats": repeats, "rows": rows})
+    return rows

@@ -1,0 +1,185 @@
+"""GC-IDM baseline: a goal-conditioned inverse dynamics MLP on frozen LeWM embeddings.
+
+    a^_i = MLP(e_i, e_{i+j}, j / gcidm_max_horizon)     the action block of model step i
+
+``e`` are the embeddings of a trained LeWM model (``LeWMModule.encode_emb``: encoder + projector,
+eval mode), frozen: GC-IDM learns only the MLP (the GC-IDM paper amortises planning on a fixed
+world-model latent space). Training pairs come from the batch's segment e_t .. e_u (L model steps,
+L = max(model.segment, model.gcidm_max_horizon), set by ``models.train.train``): per sample,
+``L`` pairs are drawn with the horizon j uniform in 1..L and the start i uniform in 0..L-j, and
+the target is the standardised action block a_i. Embeddings are computed on the fly (no cache on
+disk); the encoder runs without gradients.
+
+The frozen LeWM lives inside the GC-IDM module (``self.lewm``), rebuilt in ``__init__`` from the
+LeWM hyperparameters stored in this module's own hyperparameters, so a GC-IDM checkpoint holds
+the LeWM weights and ``load_module(gcidm_run)`` needs no other run folder.
+
+Planning (``gcidm_planner``) acts every env step: each call embeds the current and goal images
+(one encoder call on 2N images per env step, i.e. five times the encoder calls of RWM at h=5),
+predicts the block for the remaining horizon ``ceil(steps_to_goal / frame_skip)`` clamped to
+[1, gcidm_max_horizon], and returns its first action only, (N, 1, A).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from harness.config import PlanConfig
+from models.lit import R2, WorldModelModule
+
+
+class GoalIDM(nn.Module):
+    """3-layer MLP: (e_t (..., D), e_goal (..., D), horizon (..., 1)) -> (..., fs*A)."""
+
+    def __init__(self, latent_dim: int, action_block: int, hidden: int = 256):
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Linear(2 * latent_dim + 1, hidden), nn.SiLU(),
+            nn.Linear(hidden, hidden), nn.SiLU(),
+            nn.Linear(hidden, action_block),
+        )
+
+    def forward(self, z: torch.Tensor, z_goal: torch.Tensor, horizon: torch.Tensor):
+        return self.net(torch.cat([z, z_goal, horizon], -1).float())
+
+
+class GCIDMModule(WorldModelModule):
+    """The GC-IDM MLP plus the frozen LeWM that embeds its inputs.
+
+    ``lewm_hparams`` are the LeWM module's constructor arguments (its ``hparams``); they are saved
+    with this module's hyperparameters so Lightning's ``load_from_checkpoint`` rebuilds the LeWM
+    submodule before loading the (self-contained) state dict.
+    """
+
+    method = "gcidm"
+
+    def __init__(self, model: dict, train: dict, *, resolution: int, action_dim: int,
+                 total_steps: int, lewm_hparams: dict):
+        super().__init__(model, train, resolution=resolution, action_dim=action_dim,
+                         total_steps=total_steps)
+        self.save_hyperparameters()  # adds lewm_hparams to the base's hyperparameters
+        from models.lewm import LeWMModule
+
+        self.lewm = LeWMModule(**dict(lewm_hparams))
+        self.lewm.requires_grad_(False)
+        self.lewm.eval()
+        # the base built an encoder of its own; GC-IDM has none but the frozen LeWM's
+        self.encoder = self.lewm.encoder
+        m = self.mcfg
+        self.max_horizon = max(1, m.gcidm_max_horizon)
+        self.idm = GoalIDM(self.lewm.mcfg.latent_dim, self.block, m.gcidm_hidden)
+        self._r2 = R2()
+
+    def train(self, mode: bool = True):
+        """Lightning switches modes around validation; the LeWM stays in eval mode."""
+        super().train(mode)
+        self.lewm.eval()
+        return self
+
+    def encode(self, frames: torch.Tensor) -> torch.Tensor:
+        """uint8 (..., H, W, 3) -> (..., D) frozen LeWM embeddings."""
+        return self.lewm.encode_emb(frames)
+
+    def horizon_feature(self, j: torch.Tensor) -> torch.Tensor:
+        """Remaining model steps (...,) -> the normalised input feature (..., 1)."""
+        return (j.float() / self.max_horizon)[..., None]
+
+    def predict(self, z: torch.Tensor, z_goal: torch.Tensor, j: torch.Tensor) -> torch.Tensor:
+        """(..., D), (..., D), remaining model steps j (...,) -> standardised block (..., fs*A)."""
+        return self.idm(z, z_goal, self.horizon_feature(j))
+
+    def losses(self, batch, generator: torch.Generator | None = None) -> dict:
+        k = self.mcfg.history
+        with torch.no_grad():
+            emb = self.encode(batch["frames"])  # (B, F, D)
+        seg = emb[:, k - 1:].float()  # (B, L+1, D)
+        acts = batch["actions"]  # (B, L, fs*A)
+        b, L = acts.shape[:2]
+        dev = acts.device
+        gdev = generator.device if generator is not None else dev
+        # per sample L pairs: j ~ U{1..L}, i ~ U{0..L-j}
+        u = torch.rand((b, L, 2), generator=generator, device=gdev).to(dev)
+        j = 1 + (u[..., 0] * L).long().clamp_max(L - 1)  # (B, P)
+        i = (u[..., 1] * (L - j + 1)).long().clamp_max(L - j)  # (B, P)
+        rows = torch.arange(b, device=dev)[:, None]
+        z_t, z_g = seg[rows, i], seg[rows, i + j]  # (B, P, D)
+        target = acts[rows, i]  # (B, P, fs*A)
+        pred = self.predict(z_t, z_g, j)
+        loss = F.mse_loss(pred, target)
+        return {"total": loss, "pred": pred, "target": target}
+
+    def training_step(self, batch, batch_idx):
+        out = self.losses(batch)
+        self._check_finite(out["total"])
+        self.log("train/loss", out["total"], on_step=True)
+        return out["total"]
+
+    def on_validation_epoch_start(self):
+        self._r2.reset()
+
+    def validation_step(self, batch, batch_idx):
+        gen = torch.Generator(device="cpu").manual_seed(batch_idx)  # fixed pairs
+        out = self.losses(batch, gen)
+        self._r2.update(out["pred"], out["target"])
+        self.log("val/l_act", out["total"], batch_size=len(batch["actions"]), on_epoch=True)
+
+    def on_validation_epoch_end(self):
+        self.log("val/r2_act", self._r2.compute())
+
+
+def build_gcidm(kwargs: dict, dm, lewm_run_dir) -> GCIDMModule:
+    """The GC-IDM module to train (``models.train.train``'s ``build`` hook): the finished LeWM run
+    of ``lewm_run_dir`` loaded, frozen and copied inside. ``dm`` (the DataModule) is unused: the
+    action statistics are set by ``train`` and are those of the same dataset as LeWM's."""
+    from models.train import load_module
+
+    lewm = load_module(lewm_run_dir)
+    if getattr(lewm, "method", None) != "lewm":
+        raise ValueError(f"{lewm_run_dir} is not a LeWM run")
+    module = GCIDMModule(**kwargs, lewm_hparams=dict(lewm.hparams))
+    module.lewm.load_state_dict(lewm.state_dict())
+    module.lewm.requires_grad_(False)
+    module.lewm.eval()
+    return module
+
+
+class GCIDMPlanner:
+    """Acts every env step: one encoder call (current + goal), one MLP call, first action."""
+
+    name = "gcidm"
+
+    def __init__(self, module: GCIDMModule, plan_cfg: PlanConfig | None = None,
+                 device: str | torch.device | None = None):
+        if device is None:
+            device = next(module.parameters()).device
+        self.device = torch.device(device)
+        self.module = module.to(self.device).eval()
+        self.cfg = plan_cfg
+        self.frame_skip, self.history = module.mcfg.frame_skip, 1
+
+    def remaining(self, steps_to_goal: np.ndarray) -> np.ndarray:
+        """Model steps to the goal's time index, ceil(steps / frame_skip) in [1, max horizon]."""
+        j = -(-np.asarray(steps_to_goal, np.int64) // self.frame_skip)
+        return np.clip(j, 1, self.module.max_horizon)
+
+    @torch.no_grad()
+    def plan(self, ctx) -> np.ndarray:
+        mod = self.module
+        n = len(ctx.pixels)
+        imgs = np.concatenate([ctx.pixels, ctx.goal])  # (2N, H, W, 3)
+        z = mod.encode(torch.from_numpy(np.ascontiguousarray(imgs)).to(self.device))
+        j = torch.from_numpy(self.remaining(ctx.steps_to_goal)).to(self.device)  # (N,)
+        block = mod.predict(z[:n], z[n:], j)  # (N, fs*A) standardised
+        act = mod.unstandardise_blocks(block)[:, :1]  # (N, 1, A) first action of the block
+        return np.clip(act.float().cpu().numpy(), ctx.action_low,
+                       ctx.action_high).astype(np.float32)
+
+
+def gcidm_planner(module: GCIDMModule, plan_cfg: PlanConfig | None = None,
+                  device: str | torch.device | None = None) -> GCIDMPlanner:
+    """The GC-IDM planner of a trained module (``plan_cfg`` has no GC-IDM knobs; accepted for a
+    uniform signature)."""
+    return GCIDMPlanner(module, plan_cfg, device=device)

@@ -1,0 +1,411 @@
+"""Table builders: tidy result rows in, Markdown / LaTeX (booktabs) / HTML strings out.
+
+Each table is first built as a :class:`Table` (a title, column headers, and blocks of rows; a
+block is ``measured``, ``reference`` or ``published``), then rendered by :func:`render`. The
+builders are pure functions of DataFrames, so golden-text tests pin their output. Published
+numbers always sit in their own block (Table 1) or their own, labelled column (Table 3, closed
+loop): they are never mixed into our measured rows.
+"""
+
+from __future__ import annotations
+
+import html as _html
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import pandas as pd
+
+from reports import published as pub
+from reports.aggregate import ENV_ORDER, METHOD_ORDER, fmt, sr_table
+
+ENV_LABEL = {"pusht": "PushT", "cube": "Cube", "reacher": "Reacher", "tworoom": "TwoRoom",
+             "macro": "Macro"}
+METHOD_LABEL = {"rwm": "RWM", "lewm": "LeWM (CEM)", "gcidm": "GC-IDM",
+                "random": "random actions", "noop": "no-op"}
+METHOD_INFERENCE = {"rwm": "Representation plan + IDM", "lewm": "CEM", "gcidm":
+                    "Goal-conditioned IDM", "random": "uniform random actions",
+                    "noop": "zero action"}
+LEARNED = ("rwm", "gcidm", "lewm")
+REFERENCE = ("random", "noop")
+FORMATS = ("md", "tex", "html")
+
+
+@dataclass
+class Block:
+    title: str
+    rows: list[list[str]]
+    kind: str = "measured"  # measured | reference | published
+
+
+@dataclass
+class Table:
+    name: str
+    title: str
+    columns: list[str]
+    blocks: list[Block]
+    notes: list[str] = field(default_factory=list)
+    align: str = ""  # one char per column (l/r/c); default: first l, rest r
+
+    def aligns(self) -> str:
+        return self.align or ("l" + "r" * (len(self.columns) - 1))
+
+
+# --- helpers -------------------------------------------------------------------------------------
+def env_label(e: str) -> str:
+    return ENV_LABEL.get(e, str(e))
+
+
+def method_label(m: str) -> str:
+    return METHOD_LABEL.get(m, str(m))
+
+
+def envs_in(df: pd.DataFrame) -> list[str]:
+    present = list(pd.unique(df["env"])) if "env" in df else []
+    return [e for e in ENV_ORDER if e in present] + sorted(e for e in present
+                                                          if e not in ENV_ORDER)
+
+
+def _cells(long: pd.DataFrame, index: str, index_value, envs: list[str]) -> list[str]:
+    sub = long[long[index] == index_value].set_index("env")
+    out = []
+    for e in envs + ["macro"]:
+        if e in sub.index:
+            r = sub.loc[e]
+            out.append(fmt(float(r["mean"]), float(r["std"])))
+        else:
+            out.append("-")
+    return out
+
+
+def _seeds(df: pd.DataFrame, **eq) -> str:
+    d = df
+    for k, val in eq.items():
+        d = d[d[k] == val]
+    return str(d["train_seed"].nunique()) if len(d) else "0"
+
+
+def _episodes(df: pd.DataFrame, **eq) -> str:
+    d = df
+    for k, val in eq.items():
+        d = d[d[k] == val]
+    return str(len(d))
+
+
+def cell_keys(df: pd.DataFrame) -> list[str]:
+    """The columns that identify one evaluated cell (a checkpoint under one config)."""
+    keys = ["env", "method", "train_seed"]
+    for k in ("tag", "h"):
+        if k in df and df[k].nunique() > 1:
+            keys.append(k)
+    return keys
+
+
+def _protocol_note(df: pd.DataFrame) -> str:
+    parts = []
+    for col in ("preset", "goal_offset", "budget", "start_split", "h"):
+        if col in df and len(df) and not (col == "h" and df[col].nunique() > 1):
+            vals = sorted(map(str, pd.unique(df[col])))
+            parts.append(f"{col}={'/'.join(vals)}")
+    if {"env", "method", "train_seed", "eval_seed"} <= set(df.columns) and len(df):
+        n = df.groupby(cell_keys(df) + ["eval_seed"]).size()
+        lo, hi = int(n.min()), int(n.max())
+        parts.append(f"episodes/eval-seed={lo}" + (f"-{hi}" if hi != lo else ""))
+        parts.append("eval_seeds=" + ",".join(map(str, sorted(pd.unique(df["eval_seed"])))))
+    return "Protocol: " + " ".join(parts) + "; success at any step within the budget."
+
+
+AGG_NOTE = ("Measured SR (%): mean over eval seeds within each training seed, then mean ± sample "
+            "std across training seeds (no std with one seed); macro = mean over envs per "
+            "training seed, only for seeds that have every env.")
+
+
+def sr_long(df: pd.DataFrame, keys=("env", "method"), hard_only: bool = False,
+            macro_over: str = "env") -> pd.DataFrame:
+    """``aggregate.sr_table``, with its columns kept when no row qualifies (no hard goals)."""
+    d = df[df["hard"].astype(bool)] if hard_only and len(df) else df
+    if not len(d):
+        return pd.DataFrame(columns=[*keys, "mean", "std", "n_seeds"])
+    return sr_table(df, keys=keys, hard_only=hard_only, macro_over=macro_over)
+
+
+# --- Table 1 -------------------------------------------------------------------------------------
+def table1_spec(df: pd.DataFrame, with_published: bool = True) -> Table:
+    """Table 1: our rows (all goals, hard goals), the floors random/no-op, then the paper's."""
+    measured = envs_in(df) if len(df) else []
+    envs = list(ENV_ORDER) + [e for e in measured if e not in ENV_ORDER]
+    cols = ["Method", "Inference"] + [env_label(e) for e in envs] + ["Macro", "Seeds"]
+    blocks: list[Block] = []
+    if len(df):
+        present = list(pd.unique(df["method"]))
+        order = [m for m in METHOD_ORDER if m in present] + sorted(
+            m for m in present if m not in METHOD_ORDER)
+        splits = [("all goals", False)] + ([("hard goals", True)] if "hard" in df else [])
+        for label, hard in splits:
+            d = df[df["hard"].astype(bool)] if hard else df
+            if not len(d):
+                continue
+            long = sr_long(df, hard_only=hard)
+            for kind, members, title in (
+                    ("measured", [m for m in order if m not in REFERENCE],
+                     f"Ours, measured ({label})"),
+                    ("reference", [m for m in order if m in REFERENCE],
+                     f"Reference floors, measured ({label})")):
+                rows = [[method_label(m), METHOD_INFERENCE.get(m, "")]
+                        + _cells(long, "method", m, envs) + [_seeds(d, method=m)]
+                        for m in members]
+                if rows:
+                    blocks.append(Block(title, rows, kind))
+    if with_published:
+        rows = []
+        for r in pub.TABLE1:
+            cells = [str(r.values[e]) if r.values.get(e) is not None else "-" for e in envs]
+            rows.append([r.method, r.inference] + cells
+                        + [str(r.macro) if r.macro is not None else "-", "-"])
+        blocks.append(Block(f"Published: {pub.SOURCE_TABLE1}; not our measurements", rows,
+                            "published"))
+    notes = [AGG_NOTE, _protocol_note(df)] if len(df) else []
+    if len(df) and set(measured) != set(ENV_ORDER):
+        notes.append("Our macro averages only the envs measured here ("
+                     + ", ".join(env_label(e) for e in measured) + "); the published macro "
+                     "averages the paper's four.")
+    if len(df):
+        notes.append("Hard goals: goals that need the object moved (PushT, Cube), the other "
+                     "room (TwoRoom) or a real joint move (Reacher), as flagged by the env.")
+    notes += [f"Published block: {pub.TABLE1_NOTE} † = {pub._DAGGER}."]
+    return Table("table1", "Table 1: success rate (%) on the continuous-control benchmarks",
+                 cols, blocks, notes, "ll" + "r" * (len(envs) + 2))
+
+
+# --- Table 3 -------------------------------------------------------------------------------------
+def _loss_order(tags) -> list[str]:
+    tags = [t for t in tags if isinstance(t, str)]
+    return [t for t in pub.LOSS_SETS if t in tags] + sorted(t for t in tags
+                                                           if t not in pub.LOSS_SETS)
+
+
+def table3_spec(df: pd.DataFrame) -> Table:
+    """Table 3: SR by loss set (``tag``), our columns per env, then the paper's PushT column."""
+    envs = envs_in(df)
+    cols = ["Loss set", "L_int", "L_enc", "L_consist"]
+    for e in envs:
+        cols += [f"{env_label(e)} SR", f"{env_label(e)} hard"]
+    cols += ["Seeds", "PushT SR (published)"]
+    tags = _loss_order(pd.unique(df["tag"])) if len(df) else list(pub.LOSS_SETS)
+    longs = {}
+    if len(df):
+        for hard in (False, True):
+            longs[hard] = sr_long(df, keys=("tag", "env"), hard_only=hard,
+                                   macro_over="none") if (not hard or "hard" in df) else None
+    rows = []
+    for t in tags:
+        flags = pub.LOSS_SETS.get(t)
+        row = [t] + (["✓" if f else "" for f in flags] if flags else ["?", "?", "?"])
+        for e in envs:
+            for hard in (False, True):
+                lg = longs[hard]
+                if lg is None:
+                    row.append("-")
+                    continue
+                hit = lg[(lg["tag"] == t) & (lg["env"] == e)]
+                row.append(fmt(float(hit["mean"].iloc[0]), float(hit["std"].iloc[0]))
+                           if len(hit) else "-")
+        row.append(_seeds(df, tag=t) if len(df) else "0")
+        p = pub.TABLE3.get(t)
+        row.append(str(p) if p is not None else "-")
+        rows.append(row)
+    notes = [AGG_NOTE.split(";")[0] + ".", _protocol_note(df)] if len(df) else []
+    notes.append(f"Published column: {pub.SOURCE_TABLE3} (training seed 3072); not our "
+                 "measurements.")
+    return Table("table3", "Table 3: component ablation of the RWM objective", cols,
+                 [Block("Ours, measured (published values in the last column)", rows)], notes,
+                 "l" + "c" * 3 + "r" * (len(cols) - 4))
+
+
+# --- closed-loop interval ------------------------------------------------------------------------
+def closeloop_spec(df: pd.DataFrame) -> Table:
+    """SR per env and macro for each closed-loop interval h, with the paper's macro column."""
+    envs = envs_in(df)
+    multi = len(df) and "method" in df and df["method"].nunique() > 1
+    cols = (["Method"] if multi else []) + ["h"] + [env_label(e) for e in envs] + [
+        "Macro", "Seeds", "Macro (published)"]
+    rows = []
+    if len(df):
+        methods = [m for m in METHOD_ORDER if m in set(df["method"])] + sorted(
+            m for m in set(df["method"]) if m not in METHOD_ORDER)
+        for m in methods:
+            d = df[df["method"] == m]
+            long = sr_long(d, keys=("env", "h"), macro_over="env")
+            for h in sorted(int(x) for x in pd.unique(d["h"])):
+                p = pub.CLOSELOOP_MACRO.get(h) if m == "rwm" else None
+                rows.append(([method_label(m)] if multi else []) + [str(h)]
+                            + _cells(long, "h", h, envs) + [_seeds(d, h=h)]
+                            + [str(p) if p is not None else "-"])
+    else:
+        for h in sorted(pub.CLOSELOOP_MACRO):
+            rows.append([str(h), "-", "-", str(pub.CLOSELOOP_MACRO[h])])
+    notes = [AGG_NOTE, _protocol_note(df)] if len(df) else []
+    if len(df) and set(envs) != set(ENV_ORDER):
+        notes.append("Our macro averages only the envs measured here ("
+                     + ", ".join(env_label(e) for e in envs) + "); the published macro "
+                     "averages the paper's four.")
+    notes.append(f"Published column: {pub.SOURCE_CLOSELOOP}; the paper gives the macro SR at "
+                 "h=5 and h=25 only; not our measurements.")
+    return Table("closeloop", "Closed-loop interval: SR (%) against the replanning interval h",
+                 cols, [Block("Ours, measured (published values in the last column)", rows)],
+                 notes)
+
+
+# --- probes --------------------------------------------------------------------------------------
+PROBE_EVAL_LABEL = {"z": "z", "z_tilde": "z~", "z_z": "(z_t, z_t+1)",
+                    "z_ztilde": "(z_t, z~_t+1)", "ztilde_ztilde": "(z~_t, z~_t+1)"}
+PROBE_EVAL_ORDER = ["z", "z_tilde", "z_z", "z_ztilde", "ztilde_ztilde"]
+
+
+def probe_spec(probes: pd.DataFrame, split: str = "val") -> Table:
+    """R^2 of the state and action probes per env: rows (method, probe, evaluated on)."""
+    d = probes[probes["split"] == split] if len(probes) else probes
+    envs = envs_in(d)
+    cols = ["Encoder", "Probe", "Evaluated on"] + [env_label(e) for e in envs] + ["Seeds"]
+    rows = []
+    if len(d):
+        for m in [x for x in ("lewm", "rwm") if x in set(d["method"])] + sorted(
+                set(d["method"]) - {"lewm", "rwm"}):
+            for probe in [p for p in ("state", "action") if p in set(d["probe"])]:
+                sub = d[(d["method"] == m) & (d["probe"] == probe)]
+                ons = [o for o in PROBE_EVAL_ORDER if o in set(sub["eval_on"])] + sorted(
+                    set(sub["eval_on"]) - set(PROBE_EVAL_ORDER))
+                for on in ons:
+                    s = sub[sub["eval_on"] == on]
+                    row = [method_label(m).split(" ")[0], probe, PROBE_EVAL_LABEL.get(on, on)]
+                    for e in envs:
+                        x = s[s["env"] == e]["r2"].astype(float)
+                        row.append(_r2(x))
+                    row.append(str(s["train_seed"].nunique()) if "train_seed" in s else "-")
+                    rows.append(row)
+    notes = [f"R^2 on the {'episode-split validation' if split == 'val' else split} set, mean ± "
+             "std across training seeds; probes are trained on z (state) or (z_t, z_t+1) "
+             "(action) only.",
+             f"The paper reports these as figures; its text gives a state-probe R^2 of "
+             f"{pub.STATE_PROBE_R2_ENC['without L_enc']} without and "
+             f"{pub.STATE_PROBE_R2_ENC['with L_enc']} with L_enc ({pub.SOURCE_PROBES})."]
+    return Table("probes", "Probes: R^2 of frozen-encoder state and action probes", cols,
+                 [Block("Ours, measured", rows)], notes, "lll" + "r" * (len(envs) + 1))
+
+
+def _r2(x: pd.Series) -> str:
+    if not len(x):
+        return "-"
+    m = float(x.mean())
+    s = float(x.std(ddof=1)) if len(x) > 1 else math.nan
+    return f"{m:.3f}" if np.isnan(s) else f"{m:.3f} ± {s:.3f}"
+
+
+# --- renderers -----------------------------------------------------------------------------------
+def _md_cell(s: str) -> str:
+    return str(s).replace("|", "\\|")
+
+
+def to_markdown(t: Table) -> str:
+    n = len(t.columns)
+    sep = {"l": ":---", "r": "---:", "c": ":---:"}
+    lines = [f"**{t.title}**", "", "| " + " | ".join(map(_md_cell, t.columns)) + " |",
+             "|" + "|".join(sep[a] for a in t.aligns()) + "|"]
+    for b in t.blocks:
+        lines.append("| " + " | ".join([f"*{_md_cell(b.title)}*"] + [""] * (n - 1)) + " |")
+        for r in b.rows:
+            lines.append("| " + " | ".join(map(_md_cell, r)) + " |")
+    if t.notes:
+        lines.append("")
+        lines += [f"- {_md_cell(x)}" for x in t.notes]
+    return "\n".join(lines) + "\n"
+
+
+_TEX = {"\\": r"\textbackslash{}", "&": r"\&", "%": r"\%", "$": r"\$", "#": r"\#", "_": r"\_",
+        "{": r"\{", "}": r"\}", "~": r"\textasciitilde{}", "^": r"\^{}"}
+_TEX_UNICODE = {"±": r"$\pm$", "×": r"$\times$", "†": r"$^\dagger$", "✓": r"\checkmark",
+                "→": r"$\rightarrow$"}
+
+
+_TEX_AFTER = {r"R\^{}2": r"$R^2$", r"z\textasciitilde{}": r"$\tilde{z}$"}
+
+
+def tex_escape(s: str) -> str:
+    out = "".join(_TEX.get(c, c) for c in str(s))
+    for k, val in {**_TEX_UNICODE, **_TEX_AFTER}.items():
+        out = out.replace(k, val)
+    return out
+
+
+def to_latex(t: Table) -> str:
+    n = len(t.columns)
+    lines = ["% needs \\usepackage{booktabs} (and amssymb for \\checkmark)",
+             "\\begin{table}[t]", "\\centering", "\\small",
+             f"\\caption{{{tex_escape(t.title)}}}", f"\\label{{tab:{t.name}}}",
+             f"\\begin{{tabular}}{{{t.aligns()}}}", "\\toprule",
+             " & ".join(tex_escape(c) for c in t.columns) + " \\\\"]
+    for b in t.blocks:
+        lines.append("\\midrule")
+        lines.append(f"\\multicolumn{{{n}}}{{l}}{{\\textit{{{tex_escape(b.title)}}}}} \\\\")
+        for r in b.rows:
+            lines.append(" & ".join(tex_escape(c) for c in r) + " \\\\")
+    lines += ["\\bottomrule", "\\end{tabular}"]
+    if t.notes:
+        lines.append("\\par\\smallskip\\footnotesize " + " ".join(tex_escape(x) for x in t.notes))
+    lines.append("\\end{table}")
+    return "\n".join(lines) + "\n"
+
+
+def to_html(t: Table) -> str:
+    e = _html.escape
+    n = len(t.columns)
+    cls = {"l": "l", "r": "r", "c": "c"}
+    al = t.aligns()
+    out = [f'<table class="results" id="table-{e(t.name)}">',
+           f"<caption>{e(t.title)}</caption>",
+           "<thead><tr>" + "".join(f'<th class="{cls[a]}">{e(c)}</th>'
+                                   for c, a in zip(t.columns, al)) + "</tr></thead>"]
+    for b in t.blocks:
+        out.append(f'<tbody class="{e(b.kind)}">')
+        out.append(f'<tr class="block"><th colspan="{n}">{e(b.title)}</th></tr>')
+        for r in b.rows:
+            out.append("<tr>" + "".join(f'<td class="{cls[a]}">{e(str(c))}</td>'
+                                        for c, a in zip(r, al)) + "</tr>")
+        out.append("</tbody>")
+    out.append("</table>")
+    if t.notes:
+        out.append('<ul class="notes">' + "".join(f"<li>{e(x)}</li>" for x in t.notes)
+                   + "</ul>")
+    return "\n".join(out) + "\n"
+
+
+def render(t: Table, fmt_: str = "md") -> str:
+    if fmt_ == "md":
+        return to_markdown(t)
+    if fmt_ == "tex":
+        return to_latex(t)
+    if fmt_ == "html":
+        return to_html(t)
+    raise ValueError(f"unknown table format {fmt_!r}; choose from {', '.join(FORMATS)}")
+
+
+# --- string-returning entry points ---------------------------------------------------------------
+def table1(df: pd.DataFrame, fmt: str = "md", with_published: bool = True) -> str:
+    return render(table1_spec(df, with_published), fmt)
+
+
+def table3(df: pd.DataFrame, fmt: str = "md") -> str:
+    return render(table3_spec(df), fmt)
+
+
+def closeloop_table(df: pd.DataFrame, fmt: str = "md") -> str:
+    return render(closeloop_spec(df), fmt)
+
+
+def probe_table(probes: pd.DataFrame, fmt: str = "md") -> str:
+    return render(probe_spec(probes), fmt)
+
+
+def published_table1(fmt: str = "md") -> str:
+    """The published Table 1 block alone (what a report shows before any result exists)."""
+    return render(table1_spec(pd.DataFrame(), with_published=True), fmt)

@@ -1,0 +1,136 @@
+"""Planning and the evaluation protocol: an oracle loop, start rows, success at any step,
+aggregation, and the table runner's skip/resume behaviour."""
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+from harness.config import make_config
+from harness.evaluate import run_episodes, sample_starts
+from models.planners import PathPlanner, path_horizon
+
+SPEED = 5.0  # TwoRoom px per env step at |action| = 1
+FS, K = 5, 3
+
+
+def oracle_planner(h=5):
+    """Oracle encoder (the true agent position is the latent) and oracle inverse model (the
+    action block that moves the agent from one latent to the next in FS steps)."""
+
+    def encode(pixels, states):
+        return torch.as_tensor(np.asarray(states)[:, :2] if states is not None
+                               else np.zeros((len(pixels), 2)), dtype=torch.float32)
+
+    def decode(hist, nxt):
+        step = (nxt - hist[..., -1, :]) / (FS * SPEED)  # (N, H, 2) per env step
+        return step[:, :, None, :].expand(-1, -1, FS, -1).numpy()
+
+    return PathPlanner(encode, decode, frame_skip=FS, history=K, h=h)
+
+
+def test_path_horizon_shrinks():
+    assert path_horizon(np.array([25, 20, 3, 0, -10]), 5).tolist() == [5, 4, 1, 1, 1]
+    assert path_horizon(np.array([25, 0]), 5, fixed=5).tolist() == [5, 5]
+
+
+def test_oracle_planner_reaches_tworoom_goals():
+    rng = np.random.default_rng(0)
+    starts = np.stack([rng.uniform([20, 20], [90, 200]) for _ in range(8)])  # left room
+    goals = starts + rng.uniform(-40, 40, starts.shape)
+    goals = np.clip(goals, 20, [95, 200])
+    res = run_episodes("tworoom", oracle_planner(), starts, goals, resolution=32, budget=50,
+                       goal_offset=25, num_envs=4)
+    assert all(r.success for r in res)
+    assert all(0 < r.steps_to_success <= 50 for r in res)
+
+
+class PassThrough:
+    """Walks onto the goal, then walks away: success must still count (any step)."""
+
+    name, frame_skip, history = "pass", 5, 1
+
+    def plan(self, ctx):
+        d = (ctx.goal_state[:, :2] - ctx.state[:, :2]) / SPEED
+        steps = int(np.ceil(np.abs(d).max()))
+        toward = np.repeat((d / max(steps, 1))[:, None], max(steps, 1), 1)
+        away = np.repeat(np.array([[[1.0, 0.0]]]), 20, 1).repeat(len(d), 0)
+        return np.concatenate([toward, away], 1).astype(np.float32)
+
+
+def test_success_counts_at_any_step():
+    starts, goals = np.array([[30.0, 150.0]]), np.array([[60.0, 150.0]])
+    res = run_episodes("tworoom", PassThrough(), starts, goals, resolution=32, budget=50,
+                       goal_offset=25, num_envs=1)
+    # reached inside a chunk that then walks away: the episode stops there, counted as success
+    assert res[0].success
+    assert res[0].steps_to_success == 3
+
+
+def test_start_rows_respect_the_offset(tmp_path):
+    from harness.config import apply_overrides
+    from harness.pipeline import load_dataset
+
+    cfg = apply_overrides(make_config("smoke", "tworoom"), ["eval.episodes=50"])
+    ds = load_dataset(cfg, tmp_path)
+    rows = sample_starts(ds, cfg.eval, eval_seed=0)
+    assert len(rows) == 50
+    assert np.all(rows + cfg.eval.goal_offset <= ds.ep_last[rows])
+    assert np.all(ds.episode[rows] == ds.episode[rows + cfg.eval.goal_offset])
+    assert not np.array_equal(rows, sample_starts(ds, cfg.eval, eval_seed=1))
+    _, val = ds.episode_split(0.5)
+    held = sample_starts(ds, cfg.eval, 0, episodes=val)
+    assert np.isin(ds.episode[held], val).all()
+
+
+def test_aggregation_on_a_hand_made_table():
+    from reports.aggregate import sr_table
+
+    rows = []
+    # env a: seed 0 -> eval seeds 50%, 100% -> 75; seed 1 -> 25%, 75% -> 50
+    for seed, per_eval in ((0, (0.5, 1.0)), (1, (0.25, 0.75))):
+        for es, sr in zip((0, 1), per_eval):
+            for ep in range(4):
+                rows.append(dict(env="a", method="m", train_seed=seed, eval_seed=es,
+                                 success=ep < sr * 4, hard=ep % 2 == 0))
+    # env b: always 100%
+    for seed in (0, 1):
+        for es in (0, 1):
+            for ep in range(4):
+                rows.append(dict(env="b", method="m", train_seed=seed, eval_seed=es,
+                                 success=True, hard=True))
+    t = sr_table(pd.DataFrame(rows)).set_index("env")
+    assert t.loc["a", "mean"] == pytest.approx(62.5)
+    assert t.loc["a", "std"] == pytest.approx(np.std([75, 50], ddof=1))
+    assert t.loc["b", "mean"] == pytest.approx(100)
+    # macro per seed: (75+100)/2, (50+100)/2
+    assert t.loc["macro", "mean"] == pytest.approx(81.25)
+    assert t.loc["macro", "std"] == pytest.approx(np.std([87.5, 75], ddof=1))
+
+
+def test_table1_skips_finished_cells_and_resumes(tmp_path):
+    from harness.experiments import run_table1
+    from harness.runs import eval_dir, model_dir, read_json
+
+    df, out = run_table1("smoke", ["tworoom"], ["rwm"], tmp_path, workers=2)
+    assert set(df.method) == {"rwm", "random", "noop"}
+    assert (out / "episodes.parquet").exists()
+    cfg = make_config("smoke", "tworoom")
+    ev, md = eval_dir(cfg, "rwm", 0, tmp_path), model_dir(cfg, "rwm", 0, tmp_path)
+    stamp = (ev / "episodes.parquet").stat().st_mtime
+    # a second run does no work
+    df2, _ = run_table1("smoke", ["tworoom"], ["rwm"], tmp_path, workers=2)
+    assert (ev / "episodes.parquet").stat().st_mtime == stamp
+    pd.testing.assert_frame_equal(df.reset_index(drop=True), df2.reset_index(drop=True))
+    # simulate a kill during training (checkpoint kept, no final model) and during eval
+    (md / "model.ckpt").unlink()
+    (md / "status.json").unlink()
+    (md / "summary.json").unlink()
+    for p in ev.glob("*.parquet"):
+        p.unlink()
+    (ev / "status.json").unlink()
+    df3, _ = run_table1("smoke", ["tworoom"], ["rwm"], tmp_path, workers=2)
+    assert read_json(md / "status.json")["state"] == "done"
+    assert read_json(md / "summary.json")["steps"] == cfg.train.max_steps
+    assert len(df3) == len(df)
+    assert (ev / "episodes.parquet").exists()

@@ -1,0 +1,256 @@
+"""Report builders: golden tables from the fixture runs folder, figures, the HTML report, CLI.
+
+The fixture (``tests/fixtures/results/``, made by ``tests/fixtures/make_fixture.py``) is a small
+hand-made runs folder; the golden files pin the rendered tables. After a deliberate change to a
+table, regenerate them with ``.venv/bin/python tests/fixtures/make_fixture.py --golden`` and
+review the diff.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+FIXTURES = Path(__file__).parent / "fixtures"
+RUNS = FIXTURES / "results"
+GOLDEN = FIXTURES / "golden"
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+def _make_fixture():
+    spec = importlib.util.spec_from_file_location("make_fixture", FIXTURES / "make_fixture.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _read(name: str) -> pd.DataFrame:
+    fname = "probes.parquet" if name.startswith("probes") else "episodes.parquet"
+    return pd.read_parquet(RUNS / "results" / name / fname)
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    """The fixture report, built once in a fresh interpreter that must not import torch."""
+    out = tmp_path_factory.mktemp("report")
+    code = ("import json, sys; from pathlib import Path; from reports.html import build; "
+            f"r = build(Path({str(RUNS)!r}), Path({str(out)!r})); "
+            "print(json.dumps({'index': str(r.index), 'present': r.present, "
+            "'missing': r.missing, 'errors': r.errors, "
+            "'heavy': sorted(m for m in ('torch', 'models', 'lightning', 'probes', 'envs') "
+            "if m in sys.modules)}))")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         cwd=Path(__file__).parent.parent, timeout=300)
+    assert res.returncode == 0, res.stderr
+    return out, json.loads(res.stdout.strip().splitlines()[-1])
+
+
+# --- tables ----------------------------------------------------------------------------------------
+@pytest.mark.parametrize("name", sorted(p.name for p in GOLDEN.glob("*.*")))
+def test_tables_match_golden(name):
+    texts = _make_fixture().golden_texts()
+    assert name in texts, f"golden file {name} has no builder"
+    assert texts[name] == (GOLDEN / name).read_text(), (
+        f"{name} differs from its golden file; if intended, run "
+        "`.venv/bin/python tests/fixtures/make_fixture.py --golden` and review the diff")
+
+
+def test_every_table_has_golden_files():
+    texts = _make_fixture().golden_texts()
+    assert set(texts) == {p.name for p in GOLDEN.glob("*.*")}
+    assert {n.split(".")[0] for n in texts} >= {"table1", "table3", "closeloop", "probes"}
+
+
+def test_table1_published_block_is_separate_and_ours_match_aggregate():
+    from reports import tables
+    from reports.aggregate import sr_table
+
+    df = _read("table1-smoke")
+    spec = tables.table1_spec(df)
+    kinds = [b.kind for b in spec.blocks]
+    assert kinds[-1] == "published" and kinds.count("published") == 1
+    assert "not our measurements" in spec.blocks[-1].title
+    ours = [c for b in spec.blocks if b.kind != "published" for r in b.rows for c in r]
+    assert "95.44 ± 0.69" not in ours
+    pub_rows = {(r[0], r[1]): r for r in spec.blocks[-1].rows}
+    assert pub_rows[("RWM", "Representation plan + IDM")][2:7] == [
+        "95.44 ± 0.69", "100.00 ± 0.00", "97.89 ± 0.19", "99.67 ± 0.00", "98.25 ± 0.14"]
+    assert pub_rows[("LeWM", "CEM 300×(30/10)")][6] == "85.75"
+    # our RWM PushT cell is the aggregate's number
+    long = sr_table(df)
+    r = long[(long.method == "rwm") & (long.env == "pusht")].iloc[0]
+    rwm = next(row for row in spec.blocks[0].rows if row[0] == "RWM")
+    assert rwm[2] == f"{r['mean']:.1f} ± {r['std']:.1f}"
+    # floors in their own block, hard goals in their own blocks
+    titles = [b.title for b in spec.blocks]
+    assert any("Reference floors" in t for t in titles)
+    assert any("hard goals" in t for t in titles)
+
+
+def test_published_numbers():
+    from reports import published as pub
+
+    rows = {(r.method, r.inference): r for r in pub.TABLE1}
+    assert str(rows[("INTACT", "Goal-conditioned IDM")].macro) == "95.33 ± 0.58"
+    assert str(rows[("GC-IDM", "Goal-conditioned IDM")].values["pusht"]) == "84.7 ± 5.0"
+    assert str(rows[("PRISM†", "MPPI 128×30")].values["pusht"]) == "89 ± 4"
+    assert rows[("PRISM†", "MPPI 128×30")].values["reacher"] is None
+    assert {k: v.mean for k, v in pub.TABLE3.items()} == {
+        "int": 95.56, "enc+consist": 39.37, "int+enc": 96.17, "int+consist": 95.23, "all": 96.0}
+    assert {h: v.mean for h, v in pub.CLOSELOOP_MACRO.items()} == {5: 98.33, 25: 69.17}
+    assert all(r.published and r.source.startswith("RWM paper") for r in pub.TABLE1)
+
+
+def test_tables_from_empty_frames_do_not_crash():
+    from reports import tables
+
+    empty = pd.DataFrame()
+    for fn in (tables.table1, tables.table3, tables.closeloop_table):
+        for f in tables.FORMATS:
+            assert fn(empty, fmt=f)
+    assert "98.33" in tables.closeloop_table(empty)
+
+
+def test_tables_without_hard_goals():
+    from reports import tables
+
+    df = _read("table1-smoke").assign(hard=False)
+    spec = tables.table1_spec(df)
+    assert not any("hard goals" in b.title for b in spec.blocks)
+    t3 = tables.table3_spec(_read("table3-smoke").assign(hard=False))
+    assert {r[5] for r in t3.blocks[0].rows} == {"-"}
+
+
+def test_latex_is_booktabs_and_escaped():
+    from reports import tables
+
+    tex = tables.table1(_read("table1-smoke"), fmt="tex")
+    assert "\\toprule" in tex and "\\midrule" in tex and "\\bottomrule" in tex
+    assert "±" not in tex and "$\\pm$" in tex and "rwm\\_paper" in tex
+
+
+# --- figures ---------------------------------------------------------------------------------------
+def test_every_figure_is_written(tmp_path):
+    from reports import figures
+
+    t1, t3, cl, pr = (_read(n) for n in ("table1-smoke", "table3-smoke", "closeloop-smoke",
+                                         "probes-smoke"))
+    paths = [figures.table1_figure(t1, tmp_path), figures.table3_figure(t3, tmp_path),
+             figures.closeloop_figure(cl, tmp_path), figures.probe_r2_figure(pr, tmp_path),
+             figures.constructed_probe_figure(pr, tmp_path)]
+    for p in paths:
+        assert p is not None and p.read_bytes()[:8] == PNG
+    assert len({p.name for p in paths}) == len(paths)
+    for fn in (figures.table1_figure, figures.table3_figure, figures.closeloop_figure,
+               figures.probe_r2_figure, figures.constructed_probe_figure):
+        assert fn(None, tmp_path) is None
+        assert fn(pd.DataFrame(), tmp_path) is None
+
+
+def test_strips_are_found_by_config_hash(tmp_path):
+    from reports import figures
+
+    strips = figures.episode_strips(RUNS, _read("table1-smoke"), tmp_path)
+    assert [(s["env"], s["method"]) for s in strips] == [
+        ("pusht", "rwm"), ("pusht", "random"), ("tworoom", "rwm")]
+    assert all(s["path"].read_bytes()[:8] == PNG for s in strips)
+    dec = figures.decode_strips(RUNS / "results" / "probes-smoke", tmp_path / "dec")
+    assert [(e, m) for e, m, _ in dec] == [("pusht", "rwm"), ("tworoom", "rwm")]
+    assert figures.episode_strip(RUNS, "cube", "rwm", 0, "nohash", tmp_path) is None
+    assert figures.decode_strip(RUNS, "cube", "rwm", tmp_path) is None
+
+
+# --- the HTML report -------------------------------------------------------------------------------
+def test_report_from_fixture(built):
+    out, info = built
+    assert info["heavy"] == [], f"the report imported {info['heavy']}"
+    assert info["missing"] == [] and info["errors"] == []
+    html = Path(info["index"]).read_text()
+    assert html.count('src="data:image/png;base64,') == 10  # 5 figures + 3 episode + 2 decode
+    assert 'src=""' not in html and "file://" not in html
+    assert 'id="table-table1"' in html and 'id="table-published-table1"' in html
+    assert 'class="published"' in html and "not our measurements" in html
+    assert "No results yet" not in html
+    for word in ("fixture00000", "cpu (fixture, 2 cores)", "goal_offset", "eval cube lewm 42",
+                 "data.resolution", "PUBLISHED"):
+        assert word in html, word
+    for stem in ("table1-smoke", "table3-smoke", "closeloop-smoke", "probes-smoke"):
+        for ext in ("md", "tex", "html"):
+            assert (out / f"{stem}.{ext}").stat().st_size > 0
+    assert len(list(out.glob("*.png"))) >= 8
+    assert json.loads((out / "report.json").read_text())["missing"] == []
+
+
+def test_report_from_empty_runs_says_what_is_missing(tmp_path):
+    from reports.html import EXPERIMENTS, build
+
+    rep = build(tmp_path / "runs", tmp_path / "out")
+    assert set(rep.missing) == set(EXPERIMENTS) | {"strips", "decode"}
+    assert rep.present == []
+    html = rep.index.read_text()
+    assert html.count("No results yet") >= len(EXPERIMENTS)
+    for exp in EXPERIMENTS:
+        assert f"harness run {exp}" in html
+    assert 'id="table-published-table1"' in html and "95.44 ± 0.69" in html and "69.17" in html
+
+
+def test_report_survives_a_corrupt_result(tmp_path):
+    from reports.html import build
+
+    bad = tmp_path / "runs" / "results" / "table1-quick"
+    bad.mkdir(parents=True)
+    (bad / "episodes.parquet").write_bytes(b"not a parquet file")
+    rep = build(tmp_path / "runs", tmp_path / "out")
+    assert "table1" in rep.missing
+    assert rep.errors and "table1-quick" in rep.errors[0]
+    assert "unreadable" in rep.index.read_text()
+
+
+def test_cli_report_command(tmp_path):
+    import typer
+    from typer.testing import CliRunner
+
+    from harness import cli_report
+
+    app = typer.Typer()
+    bench = typer.Typer()
+    app.add_typer(bench, name="bench")
+
+    def runs(p):
+        p = Path(p or tmp_path / "runs")
+        p.mkdir(parents=True, exist_ok=True)
+        return p
+
+    cli_report.register(app, bench, guarded=lambda f: f, config=None, runs=runs)
+    res = CliRunner().invoke(app, ["report", "--runs", str(tmp_path / "empty")])
+    assert res.exit_code == 0, res.output
+    assert f"report: {tmp_path / 'empty' / 'report' / 'index.html'}" in res.output
+    assert "missing (no results yet): Table 1" in res.output
+    assert (tmp_path / "empty" / "report" / "index.html").exists()
+    res = CliRunner().invoke(app, ["report", "--runs", str(tmp_path / "empty"),
+                                   "--out", str(tmp_path / "elsewhere")])
+    assert res.exit_code == 0 and (tmp_path / "elsewhere" / "index.html").exists()
+
+
+def test_large_images_are_embedded_downscaled(tmp_path):
+    import base64
+    import io
+
+    import numpy as np
+    from PIL import Image
+
+    from reports import html
+
+    p = tmp_path / "big.png"
+    Image.fromarray(np.random.default_rng(0).integers(0, 255, (300, 2000, 3), dtype=np.uint8)
+                    ).save(p)
+    assert p.stat().st_size > html.EMBED_MAX_BYTES
+    uri = html.data_uri(p)
+    im = Image.open(io.BytesIO(base64.b64decode(uri.split(",", 1)[1])))
+    assert im.width == html.EMBED_MAX_WIDTH and im.height == 210

@@ -1,0 +1,159 @@
+"""RWM: construction, the three losses by hand, switches, anti-collapse, training and resume."""
+
+import numpy as np
+import pytest
+import torch
+
+from models.rwm import IDM, construct, idm_windows, rwm_losses
+
+B, K, L, D, A = 2, 2, 3, 4, 6  # batch, history, segment, latent, action block
+
+
+def test_construction_endpoints_and_schedule():
+    z_t, z_u = torch.randn(B, D), torch.randn(B, D)
+    path = construct(z_t, z_u, L)  # (B, L+1, D)
+    assert torch.allclose(path[:, 0], z_t) and torch.allclose(path[:, -1], z_u)
+    for i in range(L + 1):
+        a = i / L
+        assert torch.allclose(path[:, i], (1 - a) * z_t + a * z_u)
+
+
+def test_idm_windows_history():
+    seq = torch.arange(K - 1 + L + 1).float()[None, :, None].expand(1, -1, 1)  # values = index
+    hist, nxt = idm_windows(seq, K)
+    assert hist.shape == (1, L, K, 1) and nxt.shape == (1, L, 1)
+    for i in range(L):  # step i sees positions i..i+K-1 and the next one
+        assert hist[0, i, :, 0].tolist() == list(range(i, i + K))
+        assert nxt[0, i, 0].item() == i + K
+
+
+class LinearIDM(IDM):
+    """An IDM whose output is a fixed linear map, for hand computation."""
+
+    def __init__(self):
+        super().__init__(D, K, A)
+        self.W = torch.randn((K + 1) * D, A)
+
+    def forward(self, hist, nxt):
+        return torch.cat([hist.flatten(-2), nxt], -1) @ self.W
+
+
+def test_losses_by_hand():
+    torch.manual_seed(0)
+    z = torch.randn(B, K - 1 + L + 1, D)
+    acts = torch.randn(B, L, A)
+    idm = LinearIDM()
+    out = rwm_losses(z, acts, idm, history=K, lambda_enc=0.5, lambda_consist=2.0)
+    seg = z[:, K - 1:]
+    path = torch.stack([(1 - i / L) * seg[:, 0] + i / L * seg[:, -1] for i in range(L + 1)], 1)
+    ext = torch.cat([z[:, :K - 1], path], 1)
+    l_int = l_enc = 0.0
+    for i in range(L):
+        xc = torch.cat([ext[:, i:i + K].flatten(1), ext[:, i + K]], -1)
+        xe = torch.cat([z[:, i:i + K].flatten(1), z[:, i + K]], -1)
+        l_int += ((xc @ idm.W - acts[:, i]) ** 2).mean() / L
+        l_enc += ((xe @ idm.W - acts[:, i]) ** 2).mean() / L
+    l_con = sum(((path[:, i] - seg[:, i]) ** 2).mean() for i in range(1, L)) / (L - 1)
+    assert torch.allclose(out.int, l_int, atol=1e-5)
+    assert torch.allclose(out.enc, l_enc, atol=1e-5)
+    assert torch.allclose(out.consist, l_con, atol=1e-5)
+    assert torch.allclose(out.total, l_int + 0.5 * l_enc + 2.0 * l_con, atol=1e-5)
+
+
+@pytest.mark.parametrize("term", ["int", "enc", "consist"])
+def test_switching_a_term_off_removes_its_gradient(term):
+    torch.manual_seed(0)
+    z = torch.randn(B, K - 1 + L + 1, D, requires_grad=True)
+    acts = torch.randn(B, L, A)
+    idm = IDM(D, K, A, hidden=8)
+    flags = {"use_int": term == "int", "use_enc": term == "enc", "use_consist": term == "consist"}
+    out = rwm_losses(z, acts, idm, history=K, **flags)
+    out.total.backward()
+    g = z.grad.clone()
+    assert g.abs().sum() > 0
+    if term == "consist":  # only the interior encodings and the endpoints get a gradient
+        assert all(p.grad is None or p.grad.abs().sum() == 0 for p in idm.parameters())
+    if term == "int":  # interior encodings of the segment do not enter L_int
+        assert g[:, K:-1].abs().sum() == 0
+    # all terms off except this one: the total equals that term
+    assert torch.allclose(out.total, getattr(out, term))
+
+
+def test_constant_encoder_cannot_drive_l_int_down():
+    """The paper's anti-collapse argument: identical latents cannot explain different actions,
+    so L_int stays at the action variance, while informative latents fit."""
+    torch.manual_seed(0)
+    n = 256
+    acts = torch.randn(n, L, A)
+    informative = torch.cat([torch.zeros(n, K - 1, D), torch.cumsum(
+        torch.cat([torch.zeros(n, 1, D), acts[..., :D]], 1), 1)], 1)  # z moves by the action
+    results = {}
+    for name, z in (("constant", torch.ones(n, K - 1 + L + 1, D)), ("informative", informative)):
+        idm = IDM(D, K, A, hidden=64)
+        opt = torch.optim.Adam(idm.parameters(), 1e-2)
+        for _ in range(300):
+            loss = rwm_losses(z, acts, idm, history=K, use_enc=False, use_consist=False).int
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        results[name] = loss.item()
+    assert results["constant"] > 0.9 * acts.var().item()
+    assert results["informative"] < 0.5 * results["constant"]
+
+
+def test_smoke_training_lowers_loss_and_logs_r2(smoke_model):
+    import pandas as pd
+
+    from harness.runs import read_json
+
+    run = smoke_model("tworoom", "rwm")
+    summ = read_json(run / "summary.json")
+    for k in ("val/l_int", "val/l_enc", "val/l_consist", "val/r2_enc", "val/r2_int"):
+        assert k in summ and np.isfinite(summ[k])
+    m = pd.read_csv(run / "metrics.csv")
+    loss = m["train/loss"].dropna().to_numpy()
+    assert loss[-3:].mean() < loss[:3].mean()
+
+
+def test_resume_continues_step_count(tmp_path, smoke_cfg, monkeypatch):
+    from harness.pipeline import load_dataset
+    from harness.runs import read_json
+    from models.lit import RWMModule
+    from models.train import train
+
+    cfg = smoke_cfg("tworoom")
+    ds = load_dataset(cfg, tmp_path)
+    real = RWMModule.training_step
+
+    def interrupted(self, batch, idx):
+        if self.global_step == 6:
+            raise KeyboardInterrupt
+        return real(self, batch, idx)
+
+    monkeypatch.setattr(RWMModule, "training_step", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        train(cfg, "rwm", 0, ds, tmp_path / "run")
+    assert (tmp_path / "run" / "checkpoints").exists()
+    assert not (tmp_path / "run" / "model.ckpt").exists()
+    monkeypatch.setattr(RWMModule, "training_step", real)
+    train(cfg, "rwm", 0, ds, tmp_path / "run")
+    summ = read_json(tmp_path / "run" / "summary.json")
+    assert summ["steps"] == cfg.train.max_steps
+    assert read_json(tmp_path / "run" / "status.json")["state"] == "done"
+    ck = torch.load(tmp_path / "run" / "model.ckpt", weights_only=False, map_location="cpu")
+    assert ck["global_step"] == cfg.train.max_steps
+
+
+def test_nan_loss_is_recorded_as_failed(tmp_path, smoke_cfg):
+    from harness.config import apply_overrides
+    from harness.pipeline import load_dataset
+    from harness.runs import read_json
+    from models.train import TrainingFailed, train
+
+    cfg = apply_overrides(smoke_cfg("tworoom"), ["train.lr=1e30", "train.grad_clip=0"])
+    ds = load_dataset(cfg, tmp_path)
+    with pytest.raises(TrainingFailed, match="diverged|failed|non-finite"):
+        train(cfg, "rwm", 0, ds, tmp_path / "run")
+    assert read_json(tmp_path / "run" / "status.json")["state"] == "failed"
+    with pytest.raises(TrainingFailed, match="failed before"):
+        train(cfg, "rwm", 0, ds, tmp_path / "run")
