@@ -5,6 +5,7 @@ from __future__ import annotations
 import time
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
+from pathlib import Path
 
 import numpy as np
 from rich.console import Console
@@ -59,5 +60,99 @@ def bench_collect(envs=None, steps: int = 400, resolution: int = 64, workers: in
         t.add_column(c)
     for name, one, several, ratio, wall in rows:
         t.add_row(name, f"{one:.1f}", f"{several:.1f}", f"{ratio:.2f}x", f"{wall:.1f}")
+    console.print(t)
+    return rows
+
+
+def _train_rate(args: tuple) -> dict:
+    """Samples/s of ``steps`` RWM training steps, through Lightning or a plain torch loop, in a
+    fresh process (so peak RSS is this loop's own)."""
+    import os
+    import resource
+
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    import torch
+
+    from harness.config import from_dict, to_dict
+    from harness.logs import quiet_libraries
+    from harness.pipeline import load_dataset
+
+    mode, cfg_dict, runs, steps, threads = args
+    torch.set_num_threads(threads)
+    quiet_libraries()
+    cfg = from_dict(cfg_dict)
+    ds = load_dataset(cfg, Path(runs), verify=False)
+    from models.data import SegmentDataModule
+    from models.lit import RWMModule
+
+    m, t = cfg.model, cfg.train
+    dm = SegmentDataModule(ds, frame_skip=m.frame_skip, segment=m.segment, history=m.history,
+                           batch_size=t.batch_size, val_frac=t.val_frac, seed=0, num_workers=0)
+    torch.manual_seed(0)
+    module = RWMModule(model=to_dict(m), train=to_dict(t), resolution=ds.resolution,
+                       action_dim=ds.action_dim, total_steps=steps + 2)
+    warm = 2
+    if mode == "lightning":
+        import lightning as L
+        from lightning.pytorch.callbacks import Callback
+
+        class Timer(Callback):
+            def on_train_batch_start(self, trainer, *a):
+                if trainer.global_step == warm:
+                    self.t0 = time.perf_counter()
+
+        timer = Timer()
+        trainer = L.Trainer(max_steps=steps + warm, precision=t.precision,
+                            gradient_clip_val=t.grad_clip, logger=False,
+                            enable_checkpointing=False, enable_progress_bar=False,
+                            enable_model_summary=False, limit_val_batches=0,
+                            callbacks=[timer], accelerator="cpu")
+        trainer.fit(module, train_dataloaders=dm.train_dataloader())
+        dt = time.perf_counter() - timer.t0
+    else:
+        opt = module.configure_optimizers()["optimizer"]
+        it = iter(dm.train_dataloader())
+        dt = 0.0
+        for i in range(steps + warm):
+            t0 = time.perf_counter()  # data loading counted, as in Lightning's loop
+            batch = next(it)
+            with torch.autocast("cpu", dtype=torch.bfloat16):
+                loss = module.losses(batch).total
+            opt.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(module.parameters(), t.grad_clip)
+            opt.step()
+            if i >= warm:
+                dt += time.perf_counter() - t0
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return {"mode": mode, "samples_s": steps * t.batch_size / dt, "step_s": dt / steps,
+            "peak_rss_mb": rss}
+
+
+def bench_train(env: str = "pusht", preset: str = "quick", steps: int = 20, threads: int = 1,
+                runs: Path | None = None, overrides: list[str] | None = None) -> list[dict]:
+    """Training samples/s through Lightning and through a plain torch loop of the same model,
+    measured in the same run, and peak memory."""
+    from harness.config import apply_overrides, make_config, to_dict
+    from harness.pipeline import ensure_dataset
+    from harness.runs import runs_root
+
+    cfg = apply_overrides(make_config(preset, env), overrides or [])
+    root = runs_root(runs)
+    ensure_dataset(cfg, root)
+    ctx = get_context("spawn")
+    rows = []
+    for mode in ("plain", "lightning"):
+        with ProcessPoolExecutor(1, mp_context=ctx) as pool:
+            rows.append(pool.submit(_train_rate, (mode, to_dict(cfg), str(root), steps,
+                                                  threads)).result())
+    base = rows[0]["samples_s"]
+    t = Table(title=f"RWM training throughput ({env}, {preset}: batch {cfg.train.batch_size}, "
+                    f"{cfg.data.resolution} px, {cfg.train.precision}, {threads} thread(s))")
+    for c in ("loop", "samples/s", "s/step", "vs plain", "peak RSS MB"):
+        t.add_column(c)
+    for r in rows:
+        t.add_row(r["mode"], f"{r['samples_s']:.1f}", f"{r['step_s']:.3f}",
+                  f"{r['samples_s'] / base:.2f}x", f"{r['peak_rss_mb']:.0f}")
     console.print(t)
     return rows

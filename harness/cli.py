@@ -239,6 +239,19 @@ def bench_collect(env: Annotated[list[str] | None, typer.Option("--env")] = None
     run(envs=env, steps=steps, resolution=resolution, workers=workers)
 
 
+@bench_app.command("train")
+@guarded
+def bench_train_cmd(env: EnvOpt = "pusht", preset: PresetOpt = DEFAULT_PRESET,
+                    steps: int = 20, threads: int = 1, set_: SetOpt = None,
+                    runs: RunsOpt = None):
+    """Training samples/s through Lightning vs a plain torch loop (same model), peak memory."""
+    from harness.bench import bench_train
+
+    _config(env, preset, set_)
+    bench_train(env=env, preset=preset, steps=steps, threads=threads, runs=runs,
+                overrides=list(set_ or []))
+
+
 def _register_plugins() -> None:
     """Commands that live in their own modules (probe, sweep, report) register themselves."""
     import importlib

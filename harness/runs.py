@@ -55,11 +55,20 @@ def model_dir(cfg: Config, method: str, seed: int, runs: Path) -> Path:
     return runs / "models" / f"{cfg.env}-{method}-s{seed}-{stable_hash(model_key(cfg, method, seed))}"
 
 
+PLAN_FIELDS = {"rwm": ("h", "horizon"), "lewm": ("cem_samples", "cem_iters", "cem_topk",
+                                                  "cem_horizon", "cem_receding")}
+"""The plan fields each method reads (other methods read none), so that changing CEM settings
+does not invalidate RWM evaluations and vice versa."""
+
+
 def eval_key(cfg: Config, method: str, seed: int) -> dict:
     ev = to_dict(cfg.eval)
     for k in ("num_envs", "strips", "train_seeds"):
         ev.pop(k)
-    return {"model": model_key(cfg, method, seed), "plan": to_dict(cfg.plan), "eval": ev}
+    plan = {k: v for k, v in to_dict(cfg.plan).items() if k in PLAN_FIELDS.get(method, ())}
+    model = model_key(cfg, method, seed) if method not in ("random", "noop") else {
+        "data": data_key(cfg), "method": method, "frame_skip": cfg.model.frame_skip}
+    return {"model": model, "plan": plan, "eval": ev}
 
 
 def eval_dir(cfg: Config, method: str, seed: int, runs: Path) -> Path:

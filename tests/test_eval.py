@@ -96,9 +96,8 @@ def test_aggregation_on_a_hand_made_table():
     # env b: always 100%
     for seed in (0, 1):
         for es in (0, 1):
-            for ep in range(4):
-                rows.append(dict(env="b", method="m", train_seed=seed, eval_seed=es,
-                                 success=True, hard=True))
+            rows += [dict(env="b", method="m", train_seed=seed, eval_seed=es, success=True,
+                          hard=True)] * 4
     t = sr_table(pd.DataFrame(rows)).set_index("env")
     assert t.loc["a", "mean"] == pytest.approx(62.5)
     assert t.loc["a", "std"] == pytest.approx(np.std([75, 50], ddof=1))
