@@ -131,6 +131,9 @@ class TrainConfig:
     """Lightning precision (bf16 autocast on CPU and GPU)."""
     val_frac: float = 0.1
     """Sample-level validation split."""
+    heldout_frac: float = 0.0
+    """Fraction of episodes held out of training entirely (episode-level, seed 0), so that
+    ``eval.start_split=heldout`` can start episodes from data the model never saw."""
     val_every: int = 250
     """Validate every this many optimiser steps."""
     num_workers: int = 1
@@ -177,8 +180,8 @@ class EvalConfig:
     train_seeds: tuple[int, ...] = (0, 42, 3072)
     """Training seeds (INTACT)."""
     start_split: str = "all"
-    """Where start rows come from: ``all`` (the anchors' protocol) or ``heldout`` (validation
-    episodes only, never seen in training)."""
+    """Where start rows come from: ``all`` (the anchors' protocol) or ``heldout`` (only the
+    episodes that ``train.heldout_frac`` kept out of training)."""
     num_envs: int = 10
     """Parallel environments per evaluation (the encoder is batched across them)."""
     strips: int = 3
@@ -361,6 +364,9 @@ def validate(cfg: Config) -> None:
         (p.horizon >= 0, "plan.horizon must be >= 0"),
         (cfg.train.batch_size >= 2, "train.batch_size must be >= 2"),
         (0 < cfg.train.val_frac < 1, "train.val_frac must be in (0, 1)"),
+        (0 <= cfg.train.heldout_frac < 1, "train.heldout_frac must be in [0, 1)"),
+        (e.start_split != "heldout" or cfg.train.heldout_frac > 0,
+         "eval.start_split=heldout needs train.heldout_frac > 0 (episodes kept out of training)"),
     ]
     for ok, msg in checks:
         if not ok:

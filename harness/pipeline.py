@@ -111,7 +111,7 @@ def evaluate(cfg: Config, method: str, seed: int, runs: Path, *, quiet: bool = F
     ds = load_dataset(cfg, runs, verify=False)
     episodes = None
     if ev.start_split == "heldout":
-        _, episodes = ds.episode_split(cfg.train.val_frac, seed=0)
+        _, episodes = ds.episode_split(cfg.train.heldout_frac, seed=0)  # as the DataModule
     h = stable_hash(eval_key(cfg, method, seed))
     write_json(out / "config.json", {"method": method, "seed": seed, "config": to_dict(cfg),
                                      "eval_hash": h})

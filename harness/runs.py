@@ -47,6 +47,8 @@ def model_key(cfg: Config, method: str, seed: int) -> dict:
     train = to_dict(cfg.train)
     for k in ("num_workers", "threads", "val_every"):
         train.pop(k)
+    if not train.get("heldout_frac"):  # fields added later keep old hashes at their defaults
+        train.pop("heldout_frac", None)
     train["seed"] = seed
     return {"data": data_key(cfg), "model": to_dict(cfg.model), "train": train, "method": method}
 

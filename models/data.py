@@ -81,17 +81,22 @@ def _identity(batch):
 
 class SegmentDataModule(L.LightningDataModule):
     def __init__(self, ds: TrajectoryDataset, *, frame_skip: int, segment: int, history: int,
-                 batch_size: int, val_frac: float = 0.1, seed: int = 0, num_workers: int = 0):
+                 batch_size: int, val_frac: float = 0.1, seed: int = 0, num_workers: int = 0,
+                 heldout_frac: float = 0.0):
         super().__init__()
         self.ds, self.bs, self.seed, self.num_workers = ds, batch_size, seed, num_workers
         self.view = SegmentView(ds, frame_skip, segment, history)
         if len(self.view) < 4:
             raise ValueError(f"dataset {ds.root} has only {len(self.view)} segments")
+        anchors = self.view.anchors
+        if heldout_frac > 0:  # whole episodes never used for training (eval start_split=heldout)
+            _, self.heldout_episodes = ds.episode_split(heldout_frac, seed=0)
+            anchors = anchors[~np.isin(ds.episode[anchors], self.heldout_episodes)]
         rng = np.random.default_rng(seed)
-        perm = rng.permutation(len(self.view.anchors))
+        perm = rng.permutation(len(anchors))
         n_val = max(1, int(round(len(perm) * val_frac)))
-        self.val_anchors = np.sort(self.view.anchors[perm[:n_val]])
-        self.train_anchors = np.sort(self.view.anchors[perm[n_val:]])
+        self.val_anchors = np.sort(anchors[perm[:n_val]])
+        self.train_anchors = np.sort(anchors[perm[n_val:]])
         # fitted on the training split's rows only
         train_rows = np.unique(self.view.frame_rows(self.train_anchors)[:, history - 1:].ravel())
         self.mean, self.std = action_stats(ds, train_rows)

@@ -109,7 +109,7 @@ def train(cfg: Config, method: str, seed: int, ds, out: Path, *, extra: dict | N
     segment = m.segment if method != "gcidm" else max(m.segment, m.gcidm_max_horizon)
     dm = SegmentDataModule(ds, frame_skip=m.frame_skip, segment=segment, history=history,
                            batch_size=t.batch_size, val_frac=t.val_frac, seed=seed,
-                           num_workers=t.num_workers)
+                           num_workers=t.num_workers, heldout_frac=t.heldout_frac)
     steps_per_epoch = max(1, len(dm.train_set) // min(t.batch_size, len(dm.train_set)))
     total = t.epochs * steps_per_epoch if t.epochs > 0 else t.max_steps
     kwargs = dict(model=to_dict(m), train=to_dict(t), resolution=ds.resolution,

@@ -133,3 +133,23 @@ def test_table1_skips_finished_cells_and_resumes(tmp_path):
     assert read_json(md / "summary.json")["steps"] == cfg.train.max_steps
     assert len(df3) == len(df)
     assert (ev / "episodes.parquet").exists()
+
+
+def test_heldout_start_split_uses_episodes_kept_out_of_training(tmp_path):
+    from harness.config import ConfigError, apply_overrides
+    from harness.pipeline import load_dataset
+    from models.data import SegmentDataModule
+
+    base = make_config("smoke", "tworoom")
+    with pytest.raises(ConfigError, match="heldout_frac"):
+        apply_overrides(base, ["eval.start_split=heldout"])
+    cfg = apply_overrides(base, ["train.heldout_frac=0.25", "eval.start_split=heldout"])
+    ds = load_dataset(cfg, tmp_path)
+    dm = SegmentDataModule(ds, frame_skip=5, segment=3, history=3, batch_size=8,
+                           heldout_frac=cfg.train.heldout_frac)
+    trained = set(ds.episode[dm.train_anchors]) | set(ds.episode[dm.val_anchors])
+    held = set(dm.heldout_episodes)
+    assert held and not (held & trained)
+    _, episodes = ds.episode_split(cfg.train.heldout_frac, seed=0)
+    starts = sample_starts(ds, cfg.eval, 0, episodes)
+    assert set(ds.episode[starts]) <= held
