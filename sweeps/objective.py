@@ -1,0 +1,125 @@
+"""The objective of every study: the evaluation SR of the harness pipeline, called in-process.
+
+For a trial's params the objective builds one config per env (preset, then the sweep's ``--set``
+overrides, then the trial's overrides), and for each training seed in turn it trains (or reuses)
+the model and evaluates it with :func:`harness.pipeline.ensure_model` and
+:func:`harness.pipeline.evaluate`. After each seed it reports the running mean of the macro SR
+(``trial.report(sr, step=i)``, as cleanrl's tuner does) so that the pruner can stop a poor trial
+after its first seed. Every artifact is content-addressed: a trial that only changes ``plan.h``
+reuses the trained model and the dataset, and a retried trial reuses what its first attempt
+finished. Trials of parallel workers that need the same artifact wait on a file lock rather
+than build it twice.
+
+Per-trial user attrs: ``overrides`` and ``cells`` (env, seed, SR, hard-goal SR, model and eval
+folders and their config hashes) and ``sr_per_seed`` (macro SR after each seed).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, ClassVar
+
+from harness.config import Config, apply_overrides, make_config, stable_hash
+from sweeps.studies import Study
+
+
+@contextlib.contextmanager
+def artifact_lock(runs: Path, folder: Path):
+    """Hold an exclusive lock named after an artifact folder while it is being built."""
+    import fcntl
+
+    lockdir = Path(runs) / "sweeps" / "locks"
+    lockdir.mkdir(parents=True, exist_ok=True)
+    with open(lockdir / f"{folder.parent.name}-{folder.name}.lock", "w") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def cell_sr(episodes) -> tuple[float, float]:
+    """(SR %, hard-goal SR %) of one (env, training seed) cell: the mean over eval seeds of the
+    per-eval-seed success rate (the protocol of reports/aggregate.py)."""
+    sr = float(episodes.groupby("eval_seed").success.mean().mean() * 100)
+    hard = episodes[episodes.hard]
+    sr_hard = float(hard.groupby("eval_seed").success.mean().mean() * 100) if len(hard) \
+        else math.nan
+    return sr, sr_hard
+
+
+@dataclass(frozen=True)
+class Objective:
+    """Picklable objective (spawned workers receive it): macro SR over ``envs`` in percent."""
+
+    study: Study
+    preset: str
+    envs: tuple[str, ...]
+    runs: str
+    overrides: tuple[str, ...] = ()
+    uses_torch: ClassVar[bool] = True
+    """Workers set one torch thread before the first trial."""
+
+    def configs(self, params: dict[str, Any]) -> dict[str, Config]:
+        trial_over = self.study.overrides(params)
+        return {e: apply_overrides(make_config(self.preset, e), list(self.overrides) + trial_over)
+                for e in self.envs}
+
+    def __call__(self, trial) -> float:
+        import optuna
+        import pandas as pd
+
+        from harness.pipeline import ensure_dataset, ensure_model, evaluate
+        from harness.runs import dataset_dir, eval_dir, eval_key, model_dir, model_key
+
+        runs, method = Path(self.runs), self.study.method
+        params = self.study.suggest(trial)
+        cfgs = self.configs(params)
+        seeds = self.study.train_seeds(params, cfgs[self.envs[0]])
+        trial.set_user_attr("overrides", list(self.overrides) + self.study.overrides(params))
+        trial.set_user_attr("train_seeds", seeds)
+        cells: list[dict[str, Any]] = []
+        per_seed: list[float] = []
+        sr_so_far = math.nan
+        for i, seed in enumerate(seeds):
+            srs = []
+            for env, cfg in cfgs.items():
+                with artifact_lock(runs, dataset_dir(cfg, runs)):
+                    ensure_dataset(cfg, runs)
+                with artifact_lock(runs, model_dir(cfg, method, seed, runs)):
+                    mdir = ensure_model(cfg, method, seed, runs)
+                with artifact_lock(runs, eval_dir(cfg, method, seed, runs)):
+                    edir = evaluate(cfg, method, seed, runs)
+                sr, sr_hard = cell_sr(pd.read_parquet(edir / "episodes.parquet",
+                                                      columns=["eval_seed", "success", "hard"]))
+                srs.append(sr)
+                cells.append({"env": env, "seed": seed, "sr": sr, "sr_hard": sr_hard,
+                              "model": str(mdir), "eval": str(edir),
+                              "model_hash": stable_hash(model_key(cfg, method, seed)),
+                              "eval_hash": stable_hash(eval_key(cfg, method, seed))})
+            per_seed.append(sum(srs) / len(srs))
+            sr_so_far = sum(per_seed) / len(per_seed)
+            trial.set_user_attr("cells", cells)
+            trial.set_user_attr("sr_per_seed", per_seed)
+            trial.report(sr_so_far, step=i)
+            if i < len(seeds) - 1 and trial.should_prune():
+                raise optuna.TrialPruned(f"SR {sr_so_far:.1f} after {i + 1} of {len(seeds)} "
+                                         f"seeds is below the median")
+        return sr_so_far
+
+
+def make_objective(study: Study, preset: str, envs, runs: Path, overrides=()) -> Objective:
+    return Objective(study, preset, tuple(envs), str(Path(runs).resolve()), tuple(overrides))
+
+
+def set_single_thread() -> None:
+    """One torch (and BLAS) thread in this process: K workers share K cores."""
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ[var] = "1"
+    import torch
+
+    torch.set_num_threads(1)

@@ -1,0 +1,219 @@
+"""Sweeps and ablations: study validation, the CLI's errors, resumable parallel sweeps on the
+journal-file storage, the in-process harness objective, and the closed-loop experiment."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+
+import pytest
+
+from sweeps.studies import LOSS_SETS, STUDIES, Range, Study, StudyError, get_study
+
+TINY = ("eval.episodes=2", "train.max_steps=4", "train.val_every=4")
+"""Smoke preset, smaller still: a model trains in about a second."""
+
+
+class CheapObjective:
+    """A picklable stand-in for the harness objective (spawned workers import this module)."""
+
+    uses_torch = False
+
+    def __init__(self, study: Study):
+        self.study = study
+
+    def __call__(self, trial) -> float:
+        p = self.study.suggest(trial)
+        trial.report(float(p["plan.h"]), step=0)
+        return float(p["plan.h"]) + float(p["model.lambda_enc"])
+
+
+def _grid_study() -> Study:
+    return Study("tiny", ("tworoom",), {"plan.h": [5, 10], "model.lambda_enc": [0.0, 1.0]})
+
+
+def _dead_pid() -> int:
+    p = subprocess.Popen(["true"])
+    p.wait()
+    return p.pid
+
+
+# --- definitions -------------------------------------------------------------------------------
+def test_named_studies_are_valid():
+    for name in ("seeds", "loss_weights", "h", "loss_sets", "default"):
+        st = get_study(name)
+        assert st.is_grid and st.default_trials() == st.grid_size > 0
+        assert type(st.sampler()).__name__ == "GridSampler"
+        assert type(st.pruner()).__name__ == "MedianPruner"
+    assert STUDIES["h"].space["plan.h"] == [5, 10, 15, 20, 25]
+    assert 0.0 in STUDIES["loss_weights"].space["model.lambda_enc"]
+    ls = get_study("loss_sets")
+    assert ls.overrides({"loss_set": "enc+consist"}) == [
+        "model.loss_int=false", "model.loss_enc=true", "model.loss_consist=true"]
+    assert set(ls.space["loss_set"]) == set(LOSS_SETS)
+    assert get_study("seeds").train_seeds({"seed": 42}, None) == [42]
+    tpe = Study("lr", ("pusht",), {"train.lr": Range(1e-4, 1e-3, log=True), "plan.h": [5, 10]})
+    assert not tpe.validate().is_grid and type(tpe.sampler()).__name__ == "TPESampler"
+
+
+@pytest.mark.parametrize("space, match", [
+    ({"model.nope": [1]}, "unknown search-space key 'model.nope'; valid model keys"),
+    ({"nope": [1]}, "unknown search-space key 'nope'"),
+    ({"foo.bar": [1]}, "section must be one of"),
+    ({"plan.h": []}, "empty choice list for 'plan.h'"),
+    ({"plan.h": ["five"]}, "bad choice 'five' for 'plan.h': expected int"),
+    ({"plan.h": [5.5]}, "expected int"),
+    ({"plan.h": [0]}, "plan.h must be >= 1"),
+    ({"model.lambda_enc": [True]}, "expected float"),
+    ({"model.loss_int": (0, 1)}, "give a list of choices, not a range"),
+    ({"train.lr": (1e-3, 1e-4)}, "must be < high"),
+    ({"train.lr": {1, 2}}, "expected a list of choices or a (low, high) range"),
+    ({"eval.eval_seeds": [(0,)]}, "which a sweep cannot vary"),
+    ({"loss_set": ["int", "nope"]}, "unknown loss set 'nope'"),
+    ({}, "non-empty"),
+])
+def test_bad_search_space_is_a_clear_error(space, match):
+    with pytest.raises(StudyError) as e:
+        Study("bad", ("pusht",), space).validate()
+    assert isinstance(e.value, ValueError)
+    assert match in str(e.value)
+
+
+def test_unknown_study_is_a_clear_error():
+    with pytest.raises(StudyError, match="unknown study 'nope'; choose from seeds, "):
+        get_study("nope")
+    with pytest.raises(StudyError, match="unknown env"):
+        Study("x", ("mars",), {"plan.h": [5]}).validate()
+
+
+def test_cli_errors_are_one_line_exit_2(tmp_path):
+    from typer.testing import CliRunner
+
+    from harness.cli import app
+
+    runner = CliRunner()
+    for args, msg in ((["sweep", "--study", "nope"], "unknown study 'nope'"),
+                      (["sweep", "--study", "h", "--storage", "redis://x", "--runs",
+                        str(tmp_path)], "unsupported storage URL"),
+                      (["sweep", "--set", "plan.nope=1", "--runs", str(tmp_path)],
+                       "unknown key 'plan.nope'")):
+        res = runner.invoke(app, args)
+        assert res.exit_code == 2, res.output
+        lines = res.output.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("error: ") and msg in lines[0], lines
+    res = runner.invoke(app, ["sweep", "--list"])
+    assert res.exit_code == 0 and "loss_sets:" in res.output
+
+
+# --- storage, workers, resume -------------------------------------------------------------------
+@pytest.mark.parametrize("backend", ["journal", "sqlite"])
+@pytest.mark.filterwarnings("ignore:Heartbeat of storage")  # the test's own study.ask()
+def test_two_workers_then_resume_after_a_kill(tmp_path, backend):
+    import optuna
+    from optuna.trial import TrialState
+
+    from sweeps.storage import journal_path, open_storage
+    from sweeps.worker import params_key, run_sweep
+
+    st = _grid_study()
+    obj = CheapObjective(st)
+    url = None if backend == "journal" else f"sqlite:///{tmp_path / 'study.db'}"
+    kw = dict(preset="smoke", runs=tmp_path, objective=obj, workers=2, storage=url)
+    res = run_sweep(st, n_trials=2, **kw)
+    assert res.workers == 2 and res.exitcodes == [0, 0]
+    spec = res.storage
+    assert spec == (url or str(journal_path(tmp_path, "tiny-smoke").resolve()))
+    assert [t.state for t in res.study.get_trials()] == [TrialState.COMPLETE] * 2
+
+    # a worker killed mid-trial (RUNNING, its pid gone) and a trial that raised (FAIL)
+    study = optuna.load_study(study_name=res.key, storage=open_storage(spec),
+                              sampler=st.sampler(), pruner=st.pruner())
+    killed = study.ask()
+    st.suggest(killed)
+    killed.set_user_attr("worker", {"host": socket.gethostname(), "pid": _dead_pid(),
+                                    "start": "0"})
+    failed = study.ask()
+    st.suggest(failed)
+    study.tell(failed, state=TrialState.FAIL)
+    lost = {params_key(killed.params), params_key(failed.params)}
+
+    res = run_sweep(st, n_trials=4, **kw)
+    assert res.recovery.stale == [killed.number]
+    assert {params_key(p) for p in res.recovery.retried} == lost
+    trials = res.study.get_trials()
+    complete = [t for t in trials if t.state == TrialState.COMPLETE]
+    keys = [params_key(t.params) for t in complete]
+    assert len(complete) == 4 and len(set(keys)) == 4  # the full grid, no point twice
+    assert set(keys) == {params_key(p) for p in st.grid_points()}
+    assert [t.state for t in trials if t.number in (killed.number, failed.number)] == \
+        [TrialState.FAIL] * 2
+
+    again = run_sweep(st, n_trials=4, **kw)  # nothing left: no trial is added or redone
+    assert again.recovery.todo == 0 and len(again.study.get_trials()) == len(trials)
+    assert (res.folder / "trials.csv").exists()
+
+
+def test_changed_definition_is_refused(tmp_path):
+    from sweeps.worker import run_sweep
+
+    st = _grid_study()
+    run_sweep(st, preset="smoke", runs=tmp_path, objective=CheapObjective(st), n_trials=1)
+    other = Study("tiny", ("tworoom",), {"plan.h": [5, 25], "model.lambda_enc": [0.0, 1.0]})
+    with pytest.raises(StudyError, match="created with another definition"):
+        run_sweep(other, preset="smoke", runs=tmp_path, objective=CheapObjective(other))
+
+
+# --- the harness objective and the experiments (smoke preset) -----------------------------------
+def test_objective_in_process_reuses_the_model(tmp_path):
+    from optuna.trial import TrialState
+
+    from sweeps.worker import run_sweep
+
+    st = Study("hsmoke", ("tworoom",), {"plan.h": [5, 10]})
+    res = run_sweep(st, preset="smoke", runs=tmp_path, workers=1, overrides=TINY)
+    trials = res.study.get_trials()
+    assert [t.state for t in trials] == [TrialState.COMPLETE] * 2
+    assert len(list((tmp_path / "models").iterdir())) == 1  # h is not in the model key
+    cells = [t.user_attrs["cells"][0] for t in trials]
+    assert cells[0]["model"] == cells[1]["model"] and cells[0]["eval"] != cells[1]["eval"]
+    assert all(0 <= t.value <= 100 and list(t.intermediate_values) == [0] for t in trials)
+    assert all(os.path.exists(os.path.join(c["eval"], "episodes.parquet")) for c in cells)
+
+
+def test_ablation_plans_share_artifacts(tmp_path):
+    from sweeps.experiments import closeloop_plan, table3_plan
+
+    envs, cfgs, seeds, jobs = table3_plan("smoke", ["pusht", "tworoom", "cube", "reacher"],
+                                          [], tmp_path)
+    assert envs == ["pusht"] and seeds == [3072]
+    kinds = [j.kind for j in jobs]
+    assert kinds.count("collect") == 1 and kinds.count("train") == 5 == kinds.count("eval")
+    assert {j.tag for j in jobs if j.kind == "eval"} == set(LOSS_SETS)
+    assert not cfgs[("pusht", "enc+consist")].model.loss_int
+    _, _, seeds, _ = table3_plan("smoke", None, ["eval.train_seeds=0,1"], tmp_path)
+    assert seeds == [0, 1]
+
+    envs, cfgs, seeds, jobs = closeloop_plan("smoke", ["tworoom"], [], tmp_path)
+    kinds = [j.kind for j in jobs]
+    assert kinds.count("collect") == 1 and kinds.count("train") == 1 and kinds.count("eval") == 5
+    train = next(j for j in jobs if j.kind == "train")
+    assert all(j.deps == (train.key,) for j in jobs if j.kind == "eval")
+
+
+def test_closeloop_smoke_trains_once(tmp_path):
+    import pandas as pd
+
+    from harness.runs import read_json
+    from sweeps.experiments import run_closeloop
+
+    out = run_closeloop(preset="smoke", envs=["tworoom"], runs=tmp_path, overrides=list(TINY),
+                        workers=1)
+    df = pd.read_parquet(out / "episodes.parquet")
+    assert out == tmp_path / "results" / "closeloop-smoke"
+    assert sorted(df.h.unique()) == [5, 10, 15, 20, 25]
+    assert set(df.tag) == {"h5", "h10", "h15", "h20", "h25"}
+    assert set(df.train_seed) == {3072} and len(df) == 5 * 2
+    models = list((tmp_path / "models").iterdir())
+    assert len(models) == 1 and "-s3072-" in models[0].name
+    assert read_json(out / "meta.json")["failures"] == {}
