@@ -58,11 +58,16 @@ class EpochShuffle(Sampler):
 
     def __init__(self, n: int, batch_size: int, seed: int, shuffle: bool = True):
         self.n, self.bs, self.seed, self.shuffle, self.epoch = n, batch_size, seed, shuffle, 0
+        self.sampler = self  # Lightning calls ``batch_sampler.sampler.set_epoch(epoch)``
+
+    def set_epoch(self, epoch: int) -> None:
+        """Called by Lightning at each epoch start (also after a resume), so the permutation
+        depends on the epoch number, not on how many epochs this process has seen."""
+        self.epoch = epoch
 
     def __iter__(self):
         if self.shuffle:
             perm = np.random.default_rng([self.seed, self.epoch]).permutation(self.n)
-            self.epoch += 1
         else:
             perm = np.arange(self.n)
         stop = self.n - self.n % self.bs if self.shuffle and self.n >= self.bs else self.n
