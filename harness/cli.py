@@ -225,7 +225,8 @@ def run_cmd(experiment: Annotated[str, typer.Argument(help=", ".join(EXPERIMENTS
         _config(e, preset, set_)
     from harness.experiments import run_experiment
 
-    run_experiment(experiment, preset=preset, envs=envs, methods=list(method or METHODS),
+    run_experiment(experiment, preset=preset, envs=envs if env else None,
+                   methods=list(method or METHODS),
                    runs=_runs(runs), overrides=list(set_ or []), workers=workers)
 
 

@@ -216,10 +216,14 @@ def print_sr_tables(df: pd.DataFrame, keys=("env", "method"), row="method", col=
         console.print(t)
 
 
-def run_experiment(name: str, *, preset: str, envs: list[str], methods: list[str], runs: Path,
-                   overrides: list[str], workers: int) -> Path:
-    """Dispatch ``harness run NAME``; prints its table and the results path."""
+def run_experiment(name: str, *, preset: str, envs: list[str] | None, methods: list[str],
+                   runs: Path, overrides: list[str], workers: int) -> Path:
+    """Dispatch ``harness run NAME``; prints its table and the results path. ``envs=None`` means
+    each experiment's own default (Table 3: PushT; the others: all four envs)."""
     if name == "table1":
+        from envs import ENVS
+
+        envs = envs or list(ENVS)
         df, out = run_table1(preset, envs, methods, runs, overrides, workers)
         meta = read_json(out / "meta.json", {})
         console.print(meta.get("protocol", ""), highlight=False)
@@ -238,5 +242,7 @@ def run_experiment(name: str, *, preset: str, envs: list[str], methods: list[str
     if name == "probes":
         from probes.run import run_probes
 
-        return run_probes(preset=preset, envs=envs, runs=runs, overrides=overrides)
+        from envs import ENVS
+
+        return run_probes(preset=preset, envs=envs or list(ENVS), runs=runs, overrides=overrides)
     raise ValueError(name)

@@ -51,7 +51,7 @@ def _envs(envs: list[str] | None, default: list[str] | None) -> list[str]:
     """The CLI passes every env when no ``--env`` is given; Table 3 then means PushT."""
     from envs import ENVS, env_name
 
-    if not envs or (default is not None and set(envs) == set(ENVS)):
+    if not envs:
         return list(default or ENVS)
     return [env_name(e) for e in envs]
 
