@@ -240,9 +240,8 @@ def run_experiment(name: str, *, preset: str, envs: list[str] | None, methods: l
         fn = run_table3 if name == "table3" else run_closeloop
         return fn(preset=preset, envs=envs, runs=runs, overrides=overrides, workers=workers)
     if name == "probes":
-        from probes.run import run_probes
-
         from envs import ENVS
+        from probes.run import run_probes
 
         return run_probes(preset=preset, envs=envs or list(ENVS), runs=runs, overrides=overrides)
     raise ValueError(name)

@@ -48,7 +48,7 @@ def ablation_seeds(cfg: Config, overrides: list[str] | tuple[str, ...]) -> list[
 
 
 def _envs(envs: list[str] | None, default: list[str] | None) -> list[str]:
-    """The CLI passes every env when no ``--env`` is given; Table 3 then means PushT."""
+    """The given envs, or the experiment's default when none are given."""
     from envs import ENVS, env_name
 
     if not envs:
