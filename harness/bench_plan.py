@@ -112,7 +112,9 @@ def bench_plan(env: str = "tworoom", preset: str = "quick", episodes_batch: int 
             rows.append({"method": label, "batch": n, "replan_ms": 1e3 * sec,
                          "replan_cpu_ms": 1e3 * cpu,
                          "env_steps_per_replan": steps, "ms_per_env_step": 1e3 * per_step,
-                         "replan_x_rwm": sec / base[0], "env_step_x_rwm": per_step / base[1]})
+                         "replan_x_rwm": sec / base[0], "env_step_x_rwm": per_step / base[1],
+                         # planning-only episodes/s: a budget of env steps per episode
+                         "episodes_per_s": n / (per_step * cfg.eval.budget)})
     m, p = cfg.model, cfg.plan
     title = (f"planning latency, {cfg.env} {cfg.preset}: {m.encoder} {cfg.data.resolution} px, "
              f"latent {m.latent_dim}, CEM {p.cem_samples}x{p.cem_iters} top {p.cem_topk} "
@@ -121,16 +123,18 @@ def bench_plan(env: str = "tworoom", preset: str = "quick", episodes_batch: int 
     t = Table(title=title)
     t.add_column("method", no_wrap=True)
     for c in ("episodes", "ms/replan", "cpu ms/replan", "steps/replan", "ms/env step",
-              "replan/RWM", "step/RWM"):
+              "replan/RWM", "step/RWM", "episodes/s"):
         t.add_column(c, justify="right")
     for r in rows:
         t.add_row(r["method"], str(r["batch"]), f"{r['replan_ms']:.2f}",
                   f"{r['replan_cpu_ms']:.2f}",
                   str(r["env_steps_per_replan"]), f"{r['ms_per_env_step']:.3f}",
-                  f"{r['replan_x_rwm']:.1f}x", f"{r['env_step_x_rwm']:.1f}x")
+                  f"{r['replan_x_rwm']:.1f}x", f"{r['env_step_x_rwm']:.1f}x",
+                  f"{r['episodes_per_s']:.2f}")
     console.print(t)
     console.print("ms/env step = ms/replan / env steps the replan executes (for the whole batch "
-                  "of episodes); ratios (of wall time) against RWM at the same batch size; cpu "
+                  "of episodes); episodes/s = planning only, budget env steps per episode; ratios (of "
+                  "wall time) against RWM at the same batch size; cpu "
                   "ms = process CPU time (all threads), the robust figure on a busy machine.")
     if runs is not None:
         from harness.runs import write_json
