@@ -25,5 +25,6 @@ def quiet_libraries() -> None:
         ".*predict_dataloader.*",
         ".*precision.*is not supported.*",
         ".*bf16.*",
+        ".*module\\(s\\) in eval mode.*",  # GC-IDM's frozen LeWM, by design
     ):
         warnings.filterwarnings("ignore", message=pattern)
