@@ -70,12 +70,16 @@ class NoopPlanner:
                                           len(ctx.noop))).astype(np.float32).copy()
 
 
-def path_horizon(steps_to_goal: np.ndarray, frame_skip: int, fixed: int = 0) -> np.ndarray:
-    """H per episode: the paper's shrinking horizon max(1, ceil(remaining / frame_skip)), or a
-    fixed H when ``fixed`` > 0."""
+def path_horizon(steps_to_goal: np.ndarray, frame_skip: int, fixed: int = 0,
+                 h: int = 1) -> np.ndarray:
+    """H per episode: the paper's shrinking horizon ceil(remaining / frame_skip), or a fixed H
+    when ``fixed`` > 0; never shorter than ceil(h / frame_skip), so that every replan yields the
+    h actions that the closed-loop interval executes (after the goal's time index has passed,
+    the path to the goal is then h env steps long rather than one model step)."""
+    floor = max(1, -(-h // frame_skip))
     if fixed > 0:
-        return np.full(len(steps_to_goal), fixed, dtype=np.int64)
-    return np.maximum(1, -(-np.asarray(steps_to_goal) // frame_skip)).astype(np.int64)
+        return np.full(len(steps_to_goal), max(fixed, floor), dtype=np.int64)
+    return np.maximum(floor, -(-np.asarray(steps_to_goal) // frame_skip)).astype(np.int64)
 
 
 class PathPlanner:
@@ -104,7 +108,7 @@ class PathPlanner:
             z_h = self.encode(hist, None).reshape(n, k - 1, -1)  # (N, k-1, D)
         else:
             z_h = z_t[:, :0]
-        H = path_horizon(ctx.steps_to_goal, self.frame_skip, self.horizon)
+        H = path_horizon(ctx.steps_to_goal, self.frame_skip, self.horizon, self.h)
         out = np.zeros((n, self.h, len(ctx.action_low)), np.float32)
         lengths = np.zeros(n, np.int64)
         for hval in np.unique(H):  # episodes of a batch usually share H

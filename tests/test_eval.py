@@ -32,6 +32,9 @@ def oracle_planner(h=5):
 def test_path_horizon_shrinks():
     assert path_horizon(np.array([25, 20, 3, 0, -10]), 5).tolist() == [5, 4, 1, 1, 1]
     assert path_horizon(np.array([25, 0]), 5, fixed=5).tolist() == [5, 5]
+    # the closed-loop interval h: each replan yields at least h actions
+    assert path_horizon(np.array([25, 10, 0]), 5, h=25).tolist() == [5, 5, 5]
+    assert path_horizon(np.array([25, 10, 0]), 5, h=10).tolist() == [5, 2, 2]
 
 
 def test_oracle_planner_reaches_tworoom_goals():
