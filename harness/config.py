@@ -256,6 +256,9 @@ def _preset_sections(preset: str, env: str) -> dict[str, dict[str, Any]]:
             # CEM 300 x 10 (LeWM's lighter setting) keeps a LeWM evaluation within minutes on
             # 2 cores; 300 x 30 costs ~3x more. The paper preset keeps 300 x 30.
             "plan": dict(cem_iters=10),
+            # The paper's one epoch is on ~100x more data; on the quick datasets one epoch is
+            # 30-150 optimiser steps and underfits (Cube state R^2 0.13 after 1 epoch).
+            "probe": dict(epochs=10),
         }
     if preset == "paper":
         return {
