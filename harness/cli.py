@@ -225,9 +225,14 @@ def run_cmd(experiment: Annotated[str, typer.Argument(help=", ".join(EXPERIMENTS
         _config(e, preset, set_)
     from harness.experiments import run_experiment
 
-    run_experiment(experiment, preset=preset, envs=envs if env else None,
-                   methods=list(method or METHODS),
-                   runs=_runs(runs), overrides=list(set_ or []), workers=workers)
+    out = run_experiment(experiment, preset=preset, envs=envs if env else None,
+                         methods=list(method or METHODS),
+                         runs=_runs(runs), overrides=list(set_ or []), workers=workers)
+    from harness.runs import read_json
+
+    failed = read_json(Path(out) / "meta.json", {}).get("failures") or {}
+    if failed:
+        fail(f"{len(failed)} cell(s) failed (listed above); completed cells are kept", code=1)
 
 
 @bench_app.command("collect")
