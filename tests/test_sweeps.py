@@ -184,9 +184,9 @@ def test_objective_in_process_reuses_the_model(tmp_path):
 def test_ablation_plans_share_artifacts(tmp_path):
     from sweeps.experiments import closeloop_plan, table3_plan
 
-    envs, cfgs, seeds, jobs = table3_plan("smoke", ["pusht", "tworoom", "cube", "reacher"],
-                                          [], tmp_path)
+    envs, cfgs, seeds, jobs = table3_plan("smoke", None, [], tmp_path)  # default: PushT
     assert envs == ["pusht"] and seeds == [3072]
+    assert table3_plan("smoke", ["tworoom"], [], tmp_path)[0] == ["tworoom"]
     kinds = [j.kind for j in jobs]
     assert kinds.count("collect") == 1 and kinds.count("train") == 5 == kinds.count("eval")
     assert {j.tag for j in jobs if j.kind == "eval"} == set(LOSS_SETS)
