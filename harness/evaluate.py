@@ -73,10 +73,10 @@ def run_episodes(env_name: str, planner, starts: np.ndarray, goals: np.ndarray, 
             for j in act:
                 if t not in frames[j]:
                     frames[j][t] = envs[j].render().copy()
-            hist_t = [[max(0, t - (k - 1 - m) * fs) for m in range(k - 1)]] if k > 1 else [[]]
-            history = np.stack([
-                np.stack([_frame_at(frames[j], s, envs[j]) for s in hist_t[0]])
-                if k > 1 else np.zeros((0, resolution, resolution, 3), np.uint8)
+            hist_t = [max(0, t - (k - 1 - m) * fs) for m in range(k - 1)]  # oldest first
+            empty = np.zeros((0, resolution, resolution, 3), np.uint8)
+            history = np.stack([  # (n_active, k-1, H, W, 3)
+                np.stack([_frame_at(frames[j], s, envs[j]) for s in hist_t]) if hist_t else empty
                 for j in act
             ])
             ctx = PlanContext(
