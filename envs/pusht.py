@@ -24,12 +24,18 @@ WALLS = (((5.0, 506.0), (5.0, 5.0)), ((5.0, 5.0), (506.0, 5.0)),
 WALL_RADIUS = 2.0
 AGENT_RADIUS = 15.0
 """0.375 * agent scale 40."""
-T_SCALE = 40.0
-"""Block scale; the T is ``4 * scale`` wide and ``4 * scale`` tall with bars ``scale`` thick."""
+T_SCALE = 30.0
+"""Block scale; the T is ``4 * scale`` wide and ``4 * scale`` tall with bars ``scale`` thick.
+The reference's ``add_tee`` ignores its scale argument and always builds the T at scale 30
+(bar 120 x 30 px, stem 30 x 90 px), whatever its variation space says."""
 T_BAR = (-2.0 * T_SCALE, 0.0, 2.0 * T_SCALE, T_SCALE)  # (x0, y0, x1, y1) in the body frame
 T_STEM = (-0.5 * T_SCALE, T_SCALE, 0.5 * T_SCALE, 4.0 * T_SCALE)
 T_COG = (0.0, 0.5 * (0.5 * T_SCALE + 2.5 * T_SCALE))
-"""Mean of the two rectangles' centroids, (0, 60): the reference's choice (not area-weighted)."""
+"""Mean of the two rectangles' centroids, (0, 45): the reference's choice (not area-weighted)."""
+T_MOMENT = 2.0 * pymunk.moment_for_poly(1.0, [(-2.0 * T_SCALE, T_SCALE), (2.0 * T_SCALE, T_SCALE),
+                                              (2.0 * T_SCALE, 0.0), (-2.0 * T_SCALE, 0.0)])
+"""Moment of inertia, 3000: the reference adds ``moment_for_poly(1, bar)`` twice (about the body
+origin, not the centre of gravity)."""
 
 INNER = (5.0 + WALL_RADIUS, 506.0 - WALL_RADIUS)
 """Inner faces of the walls (the free area is ``[7, 504]^2``)."""
@@ -120,10 +126,14 @@ class PushT(GoalEnv):
       ``a = k_p (target - p) + k_v (0 - v)`` with ``k_p = 100, k_v = 20``; the target is
       ``agent position + 100 px * action`` (relative actions, ``Box(-1, 1, (2,))``), fixed for
       the env step; ``dt = 0.01`` with 10 physics substeps per env step (10 Hz control);
-    - block: a T of two rectangles, bar ``160 x 40`` (body frame ``x in [-80, 80], y in [0, 40]``)
-      and stem ``40 x 120`` (``x in [-20, 20], y in [40, 160]``), mass 1, moment of inertia twice
-      ``moment_for_poly(1, bar)`` and centre of gravity (0, 60), as the reference sets them;
-      the block position in the state is the body origin (top middle of the bar);
+    - block: a T of two rectangles at scale 30 (the reference's ``add_tee`` overrides its scale
+      argument with 30), bar ``120 x 30`` (body frame ``x in [-60, 60], y in [0, 30]``) and stem
+      ``30 x 90`` (``x in [-15, 15], y in [30, 120]``), mass 1, moment of inertia 3000 (twice
+      ``moment_for_poly(1, bar)`` about the body origin) and centre of gravity (0, 45), as the
+      reference sets them; the block position in the state is the body origin (top middle of
+      the bar);
+    - one pymunk space per episode, so the contact solver is warm-started across env steps as
+      in the reference (it keeps one space from ``reset`` on);
     - space: no gravity, ``damping = 0`` (bodies keep no velocity of their own between substeps:
       quasi-static pushing); contact friction 0 (the reference sets ``friction`` on the bodies,
       which pymunk ignores, so its shapes keep pymunk's default of 0);
@@ -134,10 +144,10 @@ class PushT(GoalEnv):
 
     Our choices (deviations from the reference):
 
-    - the simulator is rebuilt from the state vector at the start of every env step, so a step
-      is a pure function of the 10-d state (``set_state`` reproduces a trajectory bit for bit);
-      the price is that the contact solver is not warm-started across env steps (agent-block
-      penetration statistics under the data policy were the same with a persistent space);
+    - ``set_state`` (and so ``reset``) rebuilds the space from the 10-d state vector, without
+      cached contacts: a trajectory is a pure function of the state it was started from and the
+      actions (replay from a ``set_state`` is bit-exact), but restoring a mid-episode state
+      drops the contact cache the original run had at that step;
     - ``set_state`` does not run an extra physics substep (the reference's ``_set_state`` does);
     - the block cannot leave the arena: the walls collide as thick slabs with the segments'
       inner faces (x, y in ``[7, 504]``), and after every substep a block that the kinematic
@@ -177,6 +187,7 @@ class PushT(GoalEnv):
         self.render_goal_marker = bool(render_goal_marker)
         self._state = np.zeros(STATE_DIM, np.float64)  # (10,)
         self._state[[0, 1, 2, 3]] = (256.0, 400.0, 400.0, 100.0)  # the reference's initial pose
+        self._space: tuple[pymunk.Space, pymunk.Body, pymunk.Body] | None = None
         self._canvas = Canvas(self.resolution, WORLD)
         self._background = self._draw_background()  # (R, R, 3) uint8, static
 
@@ -194,6 +205,14 @@ class PushT(GoalEnv):
         full[: s.shape[0]] = s
         full[4] = wrap_angle(full[4])
         self._state = full
+        self._space = None  # rebuilt from the state at the next step (no cached contacts)
+
+    def set_goal(self, goal_state: Array) -> Array:
+        """As ``GoalEnv.set_goal``; the episode's space (and its contact cache) is kept."""
+        space = self._space
+        img = super().set_goal(goal_state)
+        self._space = space
+        return img
 
     def probe_state(self) -> Array:
         return self._state[:5].copy()  # (5,)
@@ -215,9 +234,9 @@ class PushT(GoalEnv):
         agent.position = (s[0], s[1])
         agent.velocity = (s[5], s[6])
 
-        bar = _rect_vertices(T_BAR)
-        block = pymunk.Body(1.0, 2.0 * pymunk.moment_for_poly(1.0, bar))
-        space.add(block, pymunk.Poly(block, bar), pymunk.Poly(block, _rect_vertices(T_STEM)))
+        block = pymunk.Body(1.0, T_MOMENT)
+        space.add(block, pymunk.Poly(block, _rect_vertices(T_BAR)),
+                  pymunk.Poly(block, _rect_vertices(T_STEM)))
         block.center_of_gravity = T_COG
         block.angle = s[4]  # angle first, then position: the origin lands exactly on (x, y)
         block.position = (s[2], s[3])
@@ -225,8 +244,14 @@ class PushT(GoalEnv):
         block.angular_velocity = s[9]
         return space, agent, block
 
+    def _sim(self) -> tuple[pymunk.Space, pymunk.Body, pymunk.Body]:
+        """The episode's space, built from the state vector on first use after ``set_state``."""
+        if self._space is None:
+            self._space = self._build_space(self._state)
+        return self._space
+
     def _apply_action(self, action: Array) -> None:
-        space, agent, block = self._build_space(self._state)
+        space, agent, block = self._sim()
         a = np.asarray(action, np.float64)
         target = pymunk.Vec2d(*agent.position) + pymunk.Vec2d(a[0], a[1]) * ACTION_SCALE
         for _ in range(N_SUBSTEPS):

@@ -7,8 +7,12 @@ from ``dm_control/suite/reacher.py`` and ``reacher.xml``:
 - two hinge joints, ``shoulder`` (unlimited) and ``wrist`` (limited to +-160 deg), damping 0.01;
   contacts disabled; two motors with gear 0.05 and ``ctrlrange [-1, 1]``;
 - physics timestep 0.02 s and no ``control_timestep`` in the suite's ``control.Environment``, so
-  one control step is one physics step of 0.02 s (one env step here = one such control step),
-  stepped with dm_control's ``Physics.step`` (``mj_step2`` then ``mj_step1``);
+  one suite control step is one physics step of 0.02 s, stepped with dm_control's
+  ``Physics.step`` (``mj_step2`` then ``mj_step1``);
+- stable-worldmodel 0.1.1's DMControl wrapper (``envs/dmcontrol/dmcontrol.py``,
+  ``action_repeat = 2``) repeats every action for two suite steps, so one env step of the
+  reference (and here) is 2 physics steps, 0.04 s: the arm moves twice as far per env step and
+  per goal offset as the suite alone would move it;
 - the suite's episode start draws every hinge uniformly in its range, or in [-pi, pi] if
   unlimited (``randomizers.randomize_limited_and_rotational_joints``).
 
@@ -53,8 +57,10 @@ except ImportError as e:  # pragma: no cover - depends on the installation
 
 QPOS_TOL = 0.05
 """Per-joint tolerance (rad) of the qpos_match success test (stable-worldmodel 0.1.1)."""
-CONTROL_TIMESTEP = 0.02
-"""Seconds per env step: the suite reacher's control step (= its physics timestep)."""
+ACTION_REPEAT = 2
+"""Physics steps per env step (stable-worldmodel 0.1.1's DMControl ``action_repeat``)."""
+CONTROL_TIMESTEP = 0.02 * ACTION_REPEAT
+"""Seconds per env step: ``ACTION_REPEAT`` suite control steps of 0.02 s."""
 CAMERA = "fixed"
 JOINTS = ("shoulder", "wrist")
 
@@ -154,7 +160,8 @@ class Reacher(GoalEnv):
 
     # --- dynamics -----------------------------------------------------------------------------
     def _apply_action(self, action: Array) -> None:
-        """One dm_control control step, with the constraint solver started cold (see module)."""
+        """One env step: ``ACTION_REPEAT`` physics steps of the same control, the constraint
+        solver started cold at the beginning of the env step (see module)."""
         self.physics.set_control(np.asarray(action, np.float64))
         self.data.qacc_warmstart[:] = 0.0
         self.physics.step(self._n_sub_steps)

@@ -13,6 +13,9 @@ from envs.pusht import (
     ANGLE_TOL,
     INNER,
     STATE_DIM,
+    T_BAR,
+    T_COG,
+    T_STEM,
     PushT,
     PushTWeakPolicy,
     block_motion_stats,
@@ -81,7 +84,7 @@ def test_determinism():
         np.testing.assert_array_equal(a, b)
 
 
-def test_set_state_reproduces_simulation_exactly():
+def test_set_state_then_replay_is_exact():
     # Start with the agent touching the block so that contacts are part of the trajectory.
     env = PushT(resolution=R)
     start = _goal(agent_x=256.0, agent_y=170.0, block_angle=0.3)
@@ -94,16 +97,67 @@ def test_set_state_reproduces_simulation_exactly():
         states.append(env.get_state())
     assert np.linalg.norm(states[-1][2:4] - start[2:4]) > 5.0  # the block was pushed
 
-    k = 10
-    other = PushT(resolution=R)
-    other.reset(seed=1)
-    other.set_state(states[k])
-    np.testing.assert_array_equal(other.get_state(), states[k])
-    env.set_state(states[k])
-    np.testing.assert_array_equal(other.render(), env.render())
-    for a, expected in zip(actions[k + 1 :], states[k + 1 :], strict=True):
-        other.step(a.astype(np.float32))
-        np.testing.assert_array_equal(other.get_state(), expected)
+    k = 5  # the agent is still in contact with the block here
+    replays = []
+    for seed in (1, 2):
+        other = PushT(resolution=R)
+        other.reset(seed=seed)  # a different episode first: nothing of it may leak
+        other.set_state(states[k])
+        np.testing.assert_array_equal(other.get_state(), states[k])
+        env.set_state(states[k])
+        np.testing.assert_array_equal(other.render(), env.render())
+        out = []
+        for a in actions[k + 1 :]:
+            other.step(a.astype(np.float32))
+            out.append(other.get_state())
+        replays.append(np.array(out))
+    np.testing.assert_array_equal(replays[0], replays[1])
+    # the original run had a warm contact cache at step k: its continuation differs slightly
+    assert 0 < np.abs(replays[0] - np.array(states[k + 1 :])).max() < 1.0
+
+
+def test_t_block_is_the_reference_scale_30_tee():
+    # stable-worldmodel 0.1.1's add_tee overrides its scale argument with 30.
+    assert T_BAR == (-60.0, 0.0, 60.0, 30.0)  # bar 120 x 30
+    assert T_STEM == (-15.0, 30.0, 15.0, 120.0)  # stem 30 x 90
+    assert T_COG == (0.0, 45.0)
+    space, _agent, block = PushT(resolution=R)._build_space(_goal())
+    assert block.moment == pytest.approx(3000.0)
+    assert block.mass == pytest.approx(1.0)
+    assert tuple(block.center_of_gravity) == pytest.approx((0.0, 45.0))
+    area = sum(sh.area for sh in block.shapes)
+    assert area == pytest.approx(120 * 30 + 30 * 90)
+    # the rendered block covers that area (in world px^2, up to antialiasing at the edges)
+    env = PushT(resolution=256)
+    env.set_state(_goal(agent_x=20.0, agent_y=20.0))
+    img = env.render().astype(int)
+    block_px = np.all(np.abs(img - np.array([119, 136, 153])) < 30, axis=-1).sum()
+    assert block_px * (512 / 256) ** 2 == pytest.approx(area, rel=0.08)
+
+
+def _push_trajectory(env: PushT, rebuild_every_step: bool) -> np.ndarray:
+    start = _goal(agent_x=256.0, agent_y=170.0, block_angle=0.3)
+    env.reset(options={"state": start})
+    rng = np.random.default_rng(0)
+    out = []
+    for _ in range(40):
+        a = np.clip(np.array([0.0, 0.6]) + rng.normal(0, 0.3, 2), -1, 1).astype(np.float32)
+        if rebuild_every_step:
+            env.set_state(env.get_state())  # drops the contact cache
+        env.step(a)
+        out.append(env.get_state())
+    return np.array(out)
+
+
+def test_one_space_per_episode_warm_starts_contacts():
+    # The reference keeps one pymunk space for the episode: its contact solver is warm-started
+    # across env steps. Rebuilding the space every step (our old behaviour) changes the pushes.
+    kept = _push_trajectory(PushT(resolution=R), rebuild_every_step=False)
+    rebuilt = _push_trajectory(PushT(resolution=R), rebuild_every_step=True)
+    assert np.linalg.norm(kept[-1][2:4] - kept[0][2:4]) > 20.0  # the block was pushed
+    assert np.abs(kept[:, 2:5] - rebuilt[:, 2:5]).max() > 1e-3
+    again = _push_trajectory(PushT(resolution=R), rebuild_every_step=False)
+    np.testing.assert_array_equal(kept, again)
 
 
 def test_goal_image_is_render_of_goal_state():

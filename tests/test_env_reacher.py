@@ -13,7 +13,7 @@ from gymnasium.utils.env_checker import check_env  # noqa: E402
 from envs import env_spec, make_policy  # noqa: E402
 from envs.base import RandomPolicy  # noqa: E402
 from envs.mujoco_render import HIDDEN_GROUP  # noqa: E402
-from envs.reacher import CONTROL_TIMESTEP, QPOS_TOL, Reacher, wrap_angle  # noqa: E402
+from envs.reacher import CONTROL_TIMESTEP, QPOS_TOL, Reacher, dmc_reacher, wrap_angle  # noqa: E402
 
 RES = 64
 A = 2
@@ -62,11 +62,28 @@ def test_renderer_settings_and_hidden_target(env):
     assert np.array_equal(env.render(), before)
 
 
-def test_one_step_is_one_control_step(env):
+def test_one_step_is_two_physics_steps(env):
+    # stable-worldmodel 0.1.1 repeats each action for 2 physics steps of 0.02 s.
+    assert CONTROL_TIMESTEP == pytest.approx(0.04)
+    assert env.model.opt.timestep == pytest.approx(0.02)
     env.reset(seed=2)
     t0 = env.data.time
     env.step(np.zeros(A, np.float32))
-    assert env.data.time - t0 == pytest.approx(CONTROL_TIMESTEP)
+    assert env.data.time - t0 == pytest.approx(0.04)
+    # the same as two suite steps of the same control
+    env.reset(options={"state": np.array([0.1, 0.2, 0.0, 0.0])})
+    env.step(np.array([1.0, -1.0], np.float32))
+    ours = env.get_state()
+    phys = dmc_reacher.Physics.from_xml_string(*dmc_reacher.get_model_and_assets())
+    phys.data.qpos[:] = [0.1, 0.2]
+    phys.data.qvel[:] = 0.0
+    phys.forward()
+    with phys.reset_context():
+        phys.data.qpos[:] = [0.1, 0.2]
+    for _ in range(2):
+        phys.set_control(np.array([1.0, -1.0]))
+        phys.step()
+    np.testing.assert_allclose(ours, np.concatenate([phys.data.qpos, phys.data.qvel]), atol=1e-12)
 
 
 def test_determinism(env):
