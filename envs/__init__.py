@@ -26,12 +26,13 @@ _ENTRY = {
     "cube": "envs.cube:Cube",
     "reacher": "envs.reacher:Reacher",
 }
-_POLICY = {
-    "pusht": "envs.pusht:PushTWeakPolicy",
-    "tworoom": "envs.tworoom:TwoRoomNoisyExpert",
-    "cube": "envs.cube:CubeNoisyOracle",
-    "reacher": "envs.base:RandomPolicy",
+POLICIES: dict[str, dict[str, str]] = {
+    "pusht": {"expert": "envs.pusht:PushTExpertPolicy", "weak": "envs.pusht:PushTWeakPolicy"},
+    "tworoom": {"expert": "envs.tworoom:TwoRoomNoisyExpert"},
+    "cube": {"oracle": "envs.cube:CubeNoisyOracle"},
+    "reacher": {"random": "envs.base:RandomPolicy"},
 }
+"""Data-collection policies per env; the first is the default (PROTOCOL.md: the anchors' data)."""
 
 for _name, _id in ENVS.items():
     if _id not in gym.registry:
@@ -69,6 +70,15 @@ def make_env(name: str, resolution: int = 64, **kwargs):
     return env_class(name)(resolution=resolution, **kwargs)
 
 
-def make_policy(name: str, **kwargs):
-    """The data-collection policy of an env, as PROTOCOL.md describes."""
-    return _load(_POLICY[env_name(name)])(**kwargs)
+def default_policy(name: str) -> str:
+    return next(iter(POLICIES[env_name(name)]))
+
+
+def make_policy(name: str, policy: str | None = None, **kwargs):
+    """A data-collection policy of an env (its default, as PROTOCOL.md describes, if
+    ``policy`` is None)."""
+    choices = POLICIES[env_name(name)]
+    policy = policy or default_policy(name)
+    if policy not in choices:
+        raise ValueError(f"unknown policy {policy!r} for {name}; choose from {', '.join(choices)}")
+    return _load(choices[policy])(**kwargs)

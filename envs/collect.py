@@ -28,8 +28,8 @@ def _episode_rng(seed: int, episode: int) -> tuple[int, np.random.Generator]:
     return env_seed, np.random.default_rng(ss.spawn(1)[0])
 
 
-def policy_kwargs(env: str, policy_scale: float) -> dict:
-    return {"action_scale": policy_scale} if env == "pusht" else {}
+def policy_kwargs(env: str, policy: str, policy_scale: float) -> dict:
+    return {"action_scale": policy_scale} if (env, policy) == ("pusht", "weak") else {}
 
 
 def collect_episode(env, policy, seed: int, episode: int, steps: int) -> dict[str, np.ndarray]:
@@ -58,12 +58,12 @@ def collect_episode(env, policy, seed: int, episode: int, steps: int) -> dict[st
 
 def _collect_shard(args: tuple) -> dict:
     """Worker: collect the episodes of one shard and write it. Runs in a fresh process."""
-    env_name, resolution, seed, steps, episodes, path, pkw = args
+    env_name, resolution, seed, steps, episodes, path, policy_name, pkw = args
     os.environ.setdefault("MUJOCO_GL", "egl")
     from envs import make_env, make_policy
 
     env = make_env(env_name, resolution=resolution)
-    policy = make_policy(env_name, **pkw)
+    policy = make_policy(env_name, policy_name, **pkw)
     parts = [collect_episode(env, policy, seed, e, steps) for e in episodes]
     env.close()
     rows = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
@@ -82,19 +82,21 @@ def collect(
     seed: int,
     workers: int = 1,
     episodes_per_shard: int = 5,
+    policy: str | None = None,
     policy_scale: float = 0.5,
     config: dict | None = None,
     progress: Callable[[int, int], None] | None = None,
 ) -> Path:
     """Collect a dataset into ``out`` (a folder that must not exist yet, or be complete)."""
-    from envs import ENVS, env_spec, make_policy
+    from envs import ENVS, default_policy, env_spec, make_policy
 
     out = Path(out)
     if (out / MANIFEST).exists():
         return out
     partial = out.with_name(out.name + ".partial")
     partial.mkdir(parents=True, exist_ok=True)
-    pkw = policy_kwargs(env_name, policy_scale)
+    policy = policy or default_policy(env_name)
+    pkw = policy_kwargs(env_name, policy, policy_scale)
     groups = [list(range(i, min(i + episodes_per_shard, episodes)))
               for i in range(0, episodes, episodes_per_shard)]
     jobs, entries = [], {}
@@ -106,7 +108,7 @@ def collect(
             if path.stat().st_size == entry["bytes"]:
                 entries[k] = entry
                 continue
-        jobs.append((k, (env_name, resolution, seed, episode_steps, eps, str(path), pkw)))
+        jobs.append((k, (env_name, resolution, seed, episode_steps, eps, str(path), policy, pkw)))
     done = len(entries)
     if progress:
         progress(done, len(groups))
@@ -138,7 +140,7 @@ def collect(
         "env": env_name,
         "env_id": ENVS[env_name],
         "resolution": resolution,
-        "policy": make_policy(env_name, **pkw).name,
+        "policy": make_policy(env_name, policy, **pkw).name,
         "policy_kwargs": pkw,
         "seed": seed,
         "episodes": episodes,

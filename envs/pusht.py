@@ -432,6 +432,192 @@ class PushTWeakPolicy(CollectPolicy):
         return np.clip((target - agent) / ACTION_SCALE, -1.0, 1.0).astype(np.float32)
 
 
+T_OUTLINE = np.array([
+    (T_BAR[0], T_BAR[1]), (T_BAR[2], T_BAR[1]), (T_BAR[2], T_BAR[3]), (T_STEM[2], T_STEM[1]),
+    (T_STEM[2], T_STEM[3]), (T_STEM[0], T_STEM[3]), (T_STEM[0], T_STEM[1]), (T_BAR[0], T_BAR[3]),
+])  # fmt: skip
+"""The T's outline (8 vertices, body frame), in order around the shape."""
+
+
+def _rotation(angle: float) -> Array:
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, -s], [s, c]])
+
+
+def _contact_candidates(spacing: float = 6.0) -> tuple[Array, Array]:
+    """Points every ~``spacing`` px along the T's outline with their outward normals, in the
+    body frame, keeping only those a disc of the agent's radius can touch (not the concave
+    corners under the bar): ``(K, 2), (K, 2)``."""
+    pts, nrm = [], []
+    for i in range(len(T_OUTLINE)):
+        a, b = T_OUTLINE[i], T_OUTLINE[(i + 1) % len(T_OUTLINE)]
+        edge = b - a
+        length = float(np.hypot(*edge))
+        out = np.array([edge[1], -edge[0]]) / length
+        mid = 0.5 * (a + b)
+        if t_block_sdf(*(mid + out), 0.0, 0.0, 0.0) < 0:
+            out = -out
+        k = max(1, int(length // spacing))
+        for j in range(k):
+            p = a + edge * (j + 0.5) / k
+            centre = p + out * (AGENT_RADIUS + 1.0)
+            if t_block_sdf(centre[0], centre[1], 0.0, 0.0, 0.0) > AGENT_RADIUS - 0.5:
+                pts.append(p)
+                nrm.append(out)
+    return np.array(pts), np.array(nrm)
+
+
+class PushTExpertPolicy(CollectPolicy):
+    """A scripted expert that pushes the T toward target poses, with time-correlated noise: our
+    stand-in for DINO-WM's PushT demonstrations (PROTOCOL.md), which cannot be downloaded.
+
+    The anchors (LeWM, INTACT, and so the paper) train PushT on noisy replays of expert pushes:
+    actions with std about 0.2 per axis (in units of 100 px, about 20 px of PD target offset
+    per step), correlated in time. This policy produces data of that kind:
+
+    - a target block pose is drawn at the start and whenever the block reaches it (within 8 px
+      and 0.1 rad) or after ``target_steps`` steps: a position ``U[0.3, 1] * target_radius`` px
+      away in a uniform direction, an angle within ``+- pi / 2`` of the current one, the T fully
+      inside the arena with a 25 px margin;
+    - every ``replan_every`` steps it picks a contact point on the T's outline (candidates every
+      6 px) whose push, a force along the inward normal (contacts are frictionless here), moves
+      the block most directly toward the target pose: the score is the cosine between the
+      push's quasi-static motion ``(n, (r x n) / k)`` and the wanted motion
+      ``(d_cog, rot_weight * d_angle * k)`` (``k = sqrt(3000)`` px, the T's radius of gyration),
+      minus ``dist_cost`` per 100 px of repositioning, plus a small bonus for keeping the
+      current contact;
+    - at the contact (within ``push_tol`` px of the pre-contact point, one agent radius + 2 px
+      out along the normal) it pushes along the inward normal at ``push_speed``, steering back
+      onto the contact as the agent slides along the frictionless edge; elsewhere it moves there
+      at up to ``max_move``, going around the block on a circle of ``around_radius`` px about
+      its centre of gravity when the straight way would touch it;
+    - AR(1) noise ``n_t = rho n_{t-1} + sqrt(1 - rho^2) sigma eps_t`` (``noise_std`` sigma,
+      ``noise_corr`` rho) is added to every action; the PD target is kept inside the arena.
+
+    With the defaults, 20 episodes x 200 steps give actions with std 0.19 per axis and lag-1
+    autocorrelation 0.8, the agent in contact with the block on about half of the steps, and the
+    block moving about 50 px and 0.5 rad per 25 steps.
+    """
+
+    name = "pusht_expert"
+
+    def __init__(
+        self,
+        noise_std: float = 0.08,
+        noise_corr: float = 0.8,
+        max_move: float = 0.3,
+        push_speed: float = 0.25,
+        push_tol: float = 12.0,
+        replan_every: int = 4,
+        target_radius: float = 120.0,
+        target_steps: int = 150,
+        rot_weight: float = 1.0,
+        dist_cost: float = 0.3,
+        around_radius: float = 95.0,
+    ):
+        self.noise_std, self.noise_corr = float(noise_std), float(noise_corr)
+        self.max_move, self.push_speed, self.push_tol = float(max_move), float(push_speed), \
+            float(push_tol)
+        self.replan_every = max(1, int(replan_every))
+        self.target_radius, self.target_steps = float(target_radius), int(target_steps)
+        self.rot_weight, self.dist_cost = float(rot_weight), float(dist_cost)
+        self.around_radius = float(around_radius)
+        self.k = float(np.sqrt(T_MOMENT))  # radius of gyration (mass 1)
+        self.contacts, self.normals = _contact_candidates()  # (K, 2), (K, 2) body frame
+        self._t = self._phase_t = 0
+        self._target: Array | None = None  # (3,) block x, y, angle
+        self._contact: int | None = None
+        self._noise = np.zeros(2)
+
+    def reset(self, env: GoalEnv, rng: np.random.Generator) -> None:
+        self._t = self._phase_t = 0
+        self._target, self._contact = None, None
+        self._noise = np.zeros(2)
+
+    # --- pieces ---------------------------------------------------------------------------------
+    def _sample_target(self, s: Array, rng: np.random.Generator) -> Array:
+        for _ in range(100):
+            d = rng.uniform(0.3, 1.0) * self.target_radius
+            phi = rng.uniform(0.0, TWO_PI)
+            pos = s[2:4] + d * np.array([np.cos(phi), np.sin(phi)])
+            ang = wrap_angle(s[4] + rng.uniform(-np.pi / 2, np.pi / 2))
+            corners = t_block_corners(pos[0], pos[1], ang)
+            if corners.min() > INNER[0] + 25.0 and corners.max() < INNER[1] - 25.0:
+                return np.array([*pos, ang])
+        return np.array([WORLD / 2, WORLD / 2, s[4]])
+
+    @staticmethod
+    def _cog(x: float, y: float, angle: float) -> Array:
+        return np.array([x, y]) + _rotation(angle) @ np.array(T_COG)
+
+    def _choose_contact(self, s: Array) -> int:
+        rot = _rotation(s[4])
+        cog, tcog = self._cog(*s[2:5]), self._cog(*self._target)
+        d_ang = (self._target[2] - s[4] + np.pi) % TWO_PI - np.pi
+        want = np.array([*(tcog - cog), self.rot_weight * d_ang * self.k])  # (3,)
+        pts = s[2:4] + self.contacts @ rot.T  # (K, 2) world contact points
+        push = -(self.normals @ rot.T)  # (K, 2) inward normals: the push directions
+        r = pts - cog
+        torque = r[:, 0] * push[:, 1] - r[:, 1] * push[:, 0]
+        motion = np.concatenate([push, (torque / self.k)[:, None]], 1)  # (K, 3)
+        score = motion @ want / (np.linalg.norm(motion, axis=1) * max(np.linalg.norm(want), 1e-6))
+        pre = pts - push * (AGENT_RADIUS + 2.0)
+        reachable = np.all((pre > ARENA[0]) & (pre < ARENA[1]), axis=1)
+        score = np.where(reachable, score, -np.inf)
+        score -= self.dist_cost * np.linalg.norm(pre - s[0:2], axis=1) / ACTION_SCALE
+        if self._contact is not None:
+            score[self._contact] += 0.05
+        return int(np.argmax(score))
+
+    @staticmethod
+    def _clear(a: Array, b: Array, s: Array) -> bool:
+        """Whether the agent's disc can move straight from ``a`` to ``b`` without touching the T
+        (grazing at the start allowed)."""
+        for t in np.linspace(0.1, 1.0, 10):
+            p = a + t * (b - a)
+            if t_block_sdf(p[0], p[1], s[2], s[3], s[4]) < AGENT_RADIUS - 0.5:
+                return False
+        return True
+
+    def __call__(self, env: GoalEnv, rng: np.random.Generator) -> Array:
+        s = env.get_state()  # (10,)
+        agent = s[0:2]
+        reached = self._target is not None and (
+            np.linalg.norm(self._target[:2] - s[2:4]) < 8.0
+            and angle_error(self._target[2], s[4]) < 0.1)
+        if self._target is None or reached or self._phase_t >= self.target_steps:
+            self._target = self._sample_target(s, rng)
+            self._phase_t = 0
+        if self._contact is None or self._t % self.replan_every == 0:
+            self._contact = self._choose_contact(s)
+        rot = _rotation(s[4])
+        normal = rot @ self.normals[self._contact]
+        pre = s[2:4] + rot @ self.contacts[self._contact] + normal * (AGENT_RADIUS + 2.0)
+        if np.linalg.norm(pre - agent) < self.push_tol:  # push, steering back onto the contact
+            move = (pre - normal * self.push_speed * ACTION_SCALE - agent) / ACTION_SCALE
+        else:  # go to the contact, around the block if the straight way touches it
+            way = pre
+            if not self._clear(agent, pre, s):
+                cog = self._cog(*s[2:5])
+                ra, rp = agent - cog, pre - cog
+                radius = max(float(np.linalg.norm(ra)), self.around_radius)
+                pa = np.arctan2(ra[1], ra[0])
+                dphi = (np.arctan2(rp[1], rp[0]) - pa + np.pi) % TWO_PI - np.pi
+                pa += float(np.clip(dphi, -0.6, 0.6))
+                way = cog + radius * np.array([np.cos(pa), np.sin(pa)])
+            move = (way - agent) / ACTION_SCALE
+            norm = float(np.linalg.norm(move))
+            if norm > self.max_move:
+                move *= self.max_move / norm
+        rho = self.noise_corr
+        self._noise = rho * self._noise + np.sqrt(1 - rho * rho) * self.noise_std * \
+            rng.standard_normal(2)
+        self._t += 1
+        self._phase_t += 1
+        target = np.clip(agent + ACTION_SCALE * (move + self._noise), ARENA[0], ARENA[1])
+        return np.clip((target - agent) / ACTION_SCALE, -1.0, 1.0).astype(np.float32)
+
+
 def block_motion_stats(states: Array, episode: Array, offset: int = 25) -> dict[str, float]:
     """Block-motion statistics of a PushT dataset (PROTOCOL.md: report them for every dataset).
 

@@ -46,8 +46,12 @@ class DataConfig:
     """Parallel collection processes."""
     episodes_per_shard: int = 5
     """Episodes per Arrow shard (a shard is the unit of parallel work and of resumption)."""
+    policy: str = ""
+    """Data-collection policy (``envs.POLICIES``); empty: the env's default (PushT ``expert``,
+    the scripted stand-in for DINO-WM's demonstrations; ``weak`` is stable-worldmodel's random
+    policy, kept as an ablation)."""
     policy_scale: float = 0.5
-    """PushT only: action scale of the weak data policy (0.5 moves the block ~34 px per 25 steps)."""
+    """PushT ``weak`` policy only: its action scale (0.5 moves the block ~34 px per 25 steps)."""
 
 
 @dataclass(frozen=True)

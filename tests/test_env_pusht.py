@@ -17,7 +17,9 @@ from envs.pusht import (
     T_COG,
     T_STEM,
     PushT,
+    PushTExpertPolicy,
     PushTWeakPolicy,
+    angle_error,
     block_motion_stats,
     t_block_corners,
 )
@@ -70,9 +72,12 @@ def test_observation_shapes(res):
 def test_registry_builds_env_and_policy():
     env = make_env("rwm/PushT-v0", resolution=R)
     assert isinstance(env, PushT) and env.resolution == R
-    pol = make_policy("pusht")
+    assert isinstance(make_policy("pusht"), PushTExpertPolicy)  # the default: expert pushes
+    pol = make_policy("pusht", "weak", action_scale=0.5)
     assert isinstance(pol, PushTWeakPolicy) and pol.name == "pusht_weak"
     assert (pol.action_scale, pol.box) == (0.5, 100.0)
+    with pytest.raises(ValueError, match="choose from expert, weak"):
+        make_policy("pusht", "human")
 
 
 def test_determinism():
@@ -277,3 +282,42 @@ def test_block_motion_stats_on_synthetic_states():
     assert stats["moving_fraction"] == pytest.approx(1.0)
     assert stats["mean_disp_px_25"] == pytest.approx(12.5)  # 5 pairs of 25 px, 5 pairs of 0 px
     assert stats["mean_rot_rad_25"] == pytest.approx(0.25)
+
+
+def test_expert_pushes_the_block_toward_its_targets_with_anchor_sized_actions():
+    env, pol = PushT(resolution=R), PushTExpertPolicy()
+    k = pol.k
+    states, episode, actions, progress = [], [], [], []
+    for ep in range(4):
+        rng = np.random.default_rng(ep)
+        env.reset(seed=ep)
+        pol.reset(env, rng)
+        start_err, best = None, None
+        for _t in range(200):
+            s = env.get_state()
+            a = pol(env, rng)
+            assert a.shape == (2,) and a.dtype == np.float32 and np.all(np.abs(a) <= 1.0)
+            if pol._phase_t == 1:  # a new target was drawn at this step
+                if start_err is not None:
+                    progress.append(best / start_err)
+                tgt = pol._target.copy()
+                start_err, best = None, None
+            err = np.linalg.norm(tgt[:2] - s[2:4]) + k * angle_error(tgt[2], s[4])
+            start_err = err if start_err is None else start_err
+            best = err if best is None else min(best, err)
+            states.append(s)
+            episode.append(ep)
+            actions.append(a)
+            env.step(a)
+        progress.append(best / start_err)
+    actions, episode = np.array(actions), np.array(episode)
+    # PROTOCOL.md: the anchors' PushT actions have std ~0.2 per axis and are correlated in time
+    assert np.all((actions.std(0) > 0.12) & (actions.std(0) < 0.3)), actions.std(0)
+    same = episode[1:] == episode[:-1]
+    for i in range(2):
+        assert np.corrcoef(actions[1:, i][same], actions[:-1, i][same])[0, 1] > 0.5
+    stats = block_motion_stats(np.array(states), episode)
+    assert stats["moving_fraction"] > 0.35, stats
+    assert stats["mean_disp_px_25"] > 20.0 and stats["mean_rot_rad_25"] > 0.15, stats
+    # purposeful: on average the pose error to a target at least halves during its phase
+    assert np.mean(progress) < 0.5, progress
