@@ -47,6 +47,8 @@ class EnvSpec:
     probe_state_names: tuple[str, ...]
     max_episode_steps: int
     """Episode length used by data collection."""
+    probe_angles: tuple[int, ...] = ()
+    """Indices of the probe state that are angles (they wrap; the state oracle uses cos/sin)."""
 
 
 class GoalEnv(gym.Env):
@@ -120,6 +122,11 @@ class GoalEnv(gym.Env):
     @property
     def goal_state(self) -> Array | None:
         return self._goal_state
+
+    @property
+    def goal_probe(self) -> Array | None:
+        """The probe state of the goal (set by ``set_goal``)."""
+        return getattr(self, "_goal_probe", None)
 
     @property
     def goal_image(self) -> Array:

@@ -174,6 +174,7 @@ class PushT(GoalEnv):
         probe_state_dim=5,
         probe_state_names=("agent_x", "agent_y", "block_x", "block_y", "block_angle"),
         max_episode_steps=200,
+        probe_angles=(4,),
     )
 
     def __init__(

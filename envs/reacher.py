@@ -89,6 +89,7 @@ class Reacher(GoalEnv):
         probe_state_dim=2,
         probe_state_names=JOINTS,
         max_episode_steps=200,
+        probe_angles=(0, 1),
     )
 
     def __init__(self, resolution: int = 64, render_mode: str | None = "rgb_array"):

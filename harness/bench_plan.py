@@ -38,7 +38,8 @@ def _context(cfg: Config, n: int, history: int, a_low, a_high, noop, rng) -> Pla
         pixels=img(n), history=img(n, max(0, history - 1)), goal=img(n),
         steps_to_goal=np.full(n, cfg.eval.goal_offset), steps_left=np.full(n, cfg.eval.budget),
         state=np.zeros((n, 1), np.float32), goal_state=np.zeros((n, 1), np.float32),
-        action_low=a_low, action_high=a_high, noop=noop,
+        probe=np.zeros((n, 1), np.float32), probe_history=np.zeros((n, max(0, history - 1), 1)),
+        goal_probe=np.zeros((n, 1), np.float32), action_low=a_low, action_high=a_high, noop=noop,
     )
 
 

@@ -21,8 +21,9 @@ PRESETS = ("smoke", "quick", "paper")
 DEFAULT_PRESET = "quick"
 """``harness run table1`` with no ``--preset`` uses this one (meaningful on 2 CPU cores)."""
 
-METHODS = ("rwm", "lewm", "gcidm")
-"""Learned methods; the reference rows ``random`` and ``noop`` need no training."""
+METHODS = ("rwm", "lewm", "gcidm", "oracle")
+"""Learned methods (``oracle``: RWM's planner and IDM on the true probe state, the ceiling);
+the reference rows ``random`` and ``noop`` need no training."""
 REFERENCE_METHODS = ("random", "noop")
 
 

@@ -65,6 +65,8 @@ def run_episodes(env_name: str, planner, starts: np.ndarray, goals: np.ndarray, 
             goal_imgs.append(env.goal_image.copy())
         goal_imgs = np.stack(goal_imgs)
         frames = [{0: env.render().copy()} for env in envs[:n]]  # env step -> frame
+        probes = [{0: env.probe_state().copy()} for env in envs[:n]]  # env step -> probe state
+        goal_probes = np.stack([env.goal_probe for env in envs[:n]])  # (n, P)
         success = np.zeros(n, bool)
         first = np.full(n, -1)
         t = 0
@@ -73,10 +75,16 @@ def run_episodes(env_name: str, planner, starts: np.ndarray, goals: np.ndarray, 
             for j in act:
                 if t not in frames[j]:
                     frames[j][t] = envs[j].render().copy()
+                    probes[j][t] = envs[j].probe_state().copy()
             hist_t = [max(0, t - (k - 1 - m) * fs) for m in range(k - 1)]  # oldest first
             empty = np.zeros((0, resolution, resolution, 3), np.uint8)
             history = np.stack([  # (n_active, k-1, H, W, 3)
                 np.stack([_frame_at(frames[j], s, envs[j]) for s in hist_t]) if hist_t else empty
+                for j in act
+            ])
+            p_dim = goal_probes.shape[1]
+            probe_history = np.stack([  # (n_active, k-1, P)
+                np.stack([_at(probes[j], s) for s in hist_t]) if hist_t else np.zeros((0, p_dim))
                 for j in act
             ])
             ctx = PlanContext(
@@ -87,6 +95,9 @@ def run_episodes(env_name: str, planner, starts: np.ndarray, goals: np.ndarray, 
                 steps_left=np.full(len(act), budget - t),
                 state=np.stack([envs[j].get_state() for j in act]),
                 goal_state=np.stack([goals[idx[j]] for j in act]),
+                probe=np.stack([probes[j][t] for j in act]),
+                probe_history=probe_history,
+                goal_probe=goal_probes[act],
                 action_low=a_low, action_high=a_high, noop=noop,
             )
             actions = np.asarray(planner.plan(ctx))  # (len(act), T, A)
@@ -103,6 +114,7 @@ def run_episodes(env_name: str, planner, starts: np.ndarray, goals: np.ndarray, 
                     for j in act:
                         if not success[j]:
                             frames[j][ts] = envs[j].render().copy()
+                            probes[j][ts] = envs[j].probe_state().copy()
             t += steps
         wall = (time.perf_counter() - t0) / n
         for j, i in enumerate(idx):
@@ -118,6 +130,11 @@ def run_episodes(env_name: str, planner, starts: np.ndarray, goals: np.ndarray, 
     for env in envs:
         env.close()
     return results
+
+
+def _at(values: dict, t: int) -> np.ndarray:
+    """The stored value at env step t, or the newest one before it."""
+    return values[t] if t in values else values[max(s for s in values if s <= t)]
 
 
 def _frame_at(frames: dict, t: int, env) -> np.ndarray:

@@ -63,6 +63,12 @@ def ensure_model(cfg: Config, method: str, seed: int, runs: Path) -> Path:
 
         def build(kwargs, dm):
             return build_gcidm(kwargs, dm, lewm)
+    elif method == "oracle":
+        from envs import env_spec
+        from models.oracle import build_oracle
+
+        def build(kwargs, dm):
+            return build_oracle(kwargs, dm, env_spec(cfg.env))
     return train(cfg, method, seed, ds, out, extra=extra, build=build)
 
 
@@ -90,6 +96,10 @@ def make_planner(cfg: Config, method: str, seed: int, runs: Path, eval_seed: int
         from models.gcidm import gcidm_planner
 
         return gcidm_planner(module, cfg.plan)
+    if method == "oracle":
+        from models.oracle import oracle_planner
+
+        return oracle_planner(module, h=cfg.plan.h, horizon=cfg.plan.horizon)
     raise ConfigError(f"unknown method {method!r}")
 
 

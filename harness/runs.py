@@ -57,7 +57,7 @@ def model_dir(cfg: Config, method: str, seed: int, runs: Path) -> Path:
     return runs / "models" / f"{cfg.env}-{method}-s{seed}-{stable_hash(model_key(cfg, method, seed))}"
 
 
-PLAN_FIELDS = {"rwm": ("h", "horizon"), "lewm": ("cem_samples", "cem_iters", "cem_topk",
+PLAN_FIELDS = {"rwm": ("h", "horizon"), "oracle": ("h", "horizon"), "lewm": ("cem_samples", "cem_iters", "cem_topk",
                                                   "cem_horizon", "cem_receding")}
 """The plan fields each method reads (other methods read none), so that changing CEM settings
 does not invalidate RWM evaluations and vice versa."""

@@ -43,6 +43,7 @@ class SegmentSet(Dataset):
             "frames": torch.from_numpy(frames),
             "actions": torch.from_numpy(acts.astype(np.float32)),
             "rows": torch.from_numpy(rows),
+            "probe": torch.from_numpy(self.view.ds.probe_state[rows]),  # (B, F, P) for oracles
         }
 
     def __getitems__(self, idx):

@@ -27,6 +27,9 @@ class PlanContext:
     steps_left: np.ndarray  # (N,) env steps left in the budget
     state: np.ndarray  # (N, S) true simulator states (oracles and references only)
     goal_state: np.ndarray  # (N, S)
+    probe: np.ndarray  # (N, P) probe states (configuration, no velocities) of the current frame
+    probe_history: np.ndarray  # (N, k-1, P) probe states of the history frames
+    goal_probe: np.ndarray  # (N, P) probe state of the goal
     action_low: np.ndarray  # (A,)
     action_high: np.ndarray  # (A,)
     noop: np.ndarray  # (A,) the action that holds still
@@ -85,27 +88,36 @@ def path_horizon(steps_to_goal: np.ndarray, frame_skip: int, fixed: int = 0,
 class PathPlanner:
     """RWM's encode-construct-decode planner: no rollout, no search.
 
-    ``encode(pixels, states) -> (N, D)`` maps observations to latents (RWM: the image encoder;
-    an oracle: the true state); ``decode(hist (N, H, k, D), nxt (N, H, D)) -> (N, H, fs, A)`` raw
-    action blocks (RWM: the IDM, unstandardised). The path to the goal has H model steps; its
-    first ``h`` env steps are executed, then the planner is called again.
+    ``encode(obs (M, ...)) -> (M, D)`` maps observations to latents: images for RWM
+    (``source="pixels"``: the current frame, its history frames and the goal image) or probe
+    states for the state oracle (``source="probe"``); ``decode(hist (N, H, k, D), nxt (N, H, D))
+    -> (N, H, fs, A)`` raw action blocks (the IDM, unstandardised). The path to the goal has H
+    model steps; its first ``h`` env steps are executed, then the planner is called again.
     """
 
     name = "rwm"
 
     def __init__(self, encode: Callable, decode: Callable, *, frame_skip: int, history: int,
-                 h: int = 5, horizon: int = 0):
-        self.encode, self.decode = encode, decode
+                 h: int = 5, horizon: int = 0, source: str = "pixels"):
+        if source not in ("pixels", "probe"):
+            raise ValueError(f"source must be pixels or probe, not {source!r}")
+        self.encode, self.decode, self.source = encode, decode, source
         self.frame_skip, self.history, self.h, self.horizon = frame_skip, history, h, horizon
+
+    def _observations(self, ctx: PlanContext):
+        if self.source == "probe":
+            return ctx.probe, ctx.probe_history, ctx.goal_probe
+        return ctx.pixels, ctx.history, ctx.goal
 
     @torch.no_grad()
     def plan(self, ctx: PlanContext) -> np.ndarray:
         n, k = len(ctx.pixels), self.history
-        z_t = self.encode(ctx.pixels, ctx.state)  # (N, D)
-        z_g = self.encode(ctx.goal, ctx.goal_state)  # (N, D)
+        cur, history, goal = self._observations(ctx)
+        z_t = self.encode(cur)  # (N, D)
+        z_g = self.encode(goal)  # (N, D)
         if k > 1:
-            hist = ctx.history.reshape(-1, *ctx.history.shape[2:])
-            z_h = self.encode(hist, None).reshape(n, k - 1, -1)  # (N, k-1, D)
+            hist = history.reshape(-1, *history.shape[2:])
+            z_h = self.encode(hist).reshape(n, k - 1, -1)  # (N, k-1, D)
         else:
             z_h = z_t[:, :0]
         H = path_horizon(ctx.steps_to_goal, self.frame_skip, self.horizon, self.h)
@@ -129,7 +141,7 @@ def rwm_planner(module, *, h: int, horizon: int = 0, device: str = "cpu") -> Pat
     """The PathPlanner of a trained RWM module."""
     module = module.to(device).eval()
 
-    def encode(pixels, _states):
+    def encode(pixels):
         return module.encode(torch.from_numpy(np.ascontiguousarray(pixels)).to(device)).float()
 
     def decode(hist, nxt):

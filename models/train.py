@@ -40,7 +40,11 @@ def module_class(method: str):
         from models.gcidm import GCIDMModule
 
         return GCIDMModule
-    raise ValueError(f"unknown method {method!r}; choose from rwm, lewm, gcidm")
+    if method == "oracle":
+        from models.oracle import OracleModule
+
+        return OracleModule
+    raise ValueError(f"unknown method {method!r}; choose from rwm, lewm, gcidm, oracle")
 
 
 def load_module(run_dir: str | Path, map_location: str = "cpu"):

@@ -18,15 +18,14 @@ def oracle_planner(h=5):
     """Oracle encoder (the true agent position is the latent) and oracle inverse model (the
     action block that moves the agent from one latent to the next in FS steps)."""
 
-    def encode(pixels, states):
-        return torch.as_tensor(np.asarray(states)[:, :2] if states is not None
-                               else np.zeros((len(pixels), 2)), dtype=torch.float32)
+    def encode(probe_states):  # TwoRoom's probe state is the agent position
+        return torch.as_tensor(np.asarray(probe_states)[:, :2], dtype=torch.float32)
 
     def decode(hist, nxt):
         step = (nxt - hist[..., -1, :]) / (FS * SPEED)  # (N, H, 2) per env step
         return step[:, :, None, :].expand(-1, -1, FS, -1).numpy()
 
-    return PathPlanner(encode, decode, frame_skip=FS, history=K, h=h)
+    return PathPlanner(encode, decode, frame_skip=FS, history=K, h=h, source="probe")
 
 
 def test_path_horizon_shrinks():

@@ -1,0 +1,138 @@
+"""The state-oracle ceiling: RWM's planner and IDM with the true probe state as the latent.
+
+No encoder is learned. The latent of an observation is a fixed standardisation of its simulator
+configuration (the probe state: positions and angles, no velocities)::
+
+    z = (phi(s) - mu) / sigma,   phi(s) = (s_linear, cos s_angle, sin s_angle)
+
+with ``mu`` and ``sigma`` fitted on the training rows and stored in the checkpoint; angles (the
+PushT block angle, the Reacher joints: ``EnvSpec.probe_angles``) enter as cosine and sine so that
+the latent does not jump where an angle wraps. The IDM (the same 3-layer MLP, observation history
+and action blocks as RWM) is trained on the same data with RWM's losses: L_int along straight
+paths between the endpoint latents and L_enc on neighbouring true latents (L_consist has nothing
+to train and is only measured). Planning is RWM's encode-construct-decode loop with this latent.
+
+What the row tells: the success that the data, the IDM and the planner allow when the latent is
+perfect. The gap between it and RWM is what representation learning leaves on the table; the
+gap between it and 100 % is the data's and the planner's (a straight path in state space is not
+always executable: pushing the T needs contact first).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+from models.lit import R2, WorldModelModule
+from models.rwm import IDM, rwm_losses
+
+
+def feature_dim(probe_dim: int, angles: tuple[int, ...]) -> int:
+    return probe_dim + len(angles)
+
+
+class StateFeatures(nn.Module):
+    """Probe states (..., P) -> standardised features (..., P + #angles)."""
+
+    def __init__(self, probe_dim: int, angles: tuple[int, ...]):
+        super().__init__()
+        self.angles = tuple(int(a) for a in angles)
+        self.linear = tuple(i for i in range(probe_dim) if i not in self.angles)
+        dim = feature_dim(probe_dim, self.angles)
+        self.register_buffer("mean", torch.zeros(dim))
+        self.register_buffer("std", torch.ones(dim))
+
+    def raw(self, s: torch.Tensor) -> torch.Tensor:
+        s = s.double()
+        parts = [s[..., list(self.linear)]]
+        if self.angles:
+            a = s[..., list(self.angles)]
+            parts += [torch.cos(a), torch.sin(a)]
+        return torch.cat(parts, -1).float()
+
+    def fit(self, states: np.ndarray) -> None:
+        f = self.raw(torch.as_tensor(np.asarray(states, np.float64)))
+        self.mean.copy_(f.mean(0))
+        self.std.copy_(f.std(0).clamp_min(1e-6))
+
+    def forward(self, s: torch.Tensor) -> torch.Tensor:
+        return (self.raw(s) - self.mean) / self.std
+
+
+class OracleModule(WorldModelModule):
+    """State features + RWM's IDM trained with RWM's losses on the true latents."""
+
+    method = "oracle"
+
+    def __init__(self, model: dict, train: dict, *, resolution: int, action_dim: int,
+                 total_steps: int, probe_dim: int, probe_angles: tuple[int, ...] = ()):
+        super().__init__(model, train, resolution=resolution, action_dim=action_dim,
+                         total_steps=total_steps)
+        self.save_hyperparameters()
+        m = self.mcfg
+        self.encoder = StateFeatures(probe_dim, tuple(probe_angles))  # replaces the image encoder
+        dim = feature_dim(probe_dim, tuple(probe_angles))
+        self.idm = IDM(dim, m.history, self.block, m.idm_hidden)
+        self._r2_enc, self._r2_int = R2(), R2()
+
+    def encode_states(self, states: torch.Tensor) -> torch.Tensor:
+        return self.encoder(states)
+
+    def _losses(self, batch, train: bool):
+        m = self.mcfg
+        z = self.encode_states(batch["probe"])  # (B, k-1+L+1, D)
+        if train:
+            return rwm_losses(z, batch["actions"], self.idm, history=m.history,
+                              use_int=m.loss_int, use_enc=m.loss_enc,
+                              use_consist=m.loss_consist, lambda_enc=m.lambda_enc,
+                              lambda_consist=m.lambda_consist)
+        return rwm_losses(z, batch["actions"], self.idm, history=m.history)
+
+    def training_step(self, batch, batch_idx):
+        out = self._losses(batch, train=True)
+        self._check_finite(out.total)
+        self.log_dict({"train/loss": out.total, "train/l_int": out.int, "train/l_enc": out.enc,
+                       "train/l_consist": out.consist}, on_step=True)
+        return out.total
+
+    def on_validation_epoch_start(self):
+        self._r2_enc.reset()
+        self._r2_int.reset()
+
+    def validation_step(self, batch, batch_idx):
+        out = self._losses(batch, train=False)
+        self._r2_enc.update(out.pred_enc, batch["actions"])
+        self._r2_int.update(out.pred_int, batch["actions"])
+        self.log_dict({"val/l_int": out.int, "val/l_enc": out.enc, "val/l_consist": out.consist},
+                      batch_size=len(batch["actions"]), on_epoch=True)
+
+    def on_validation_epoch_end(self):
+        self.log("val/r2_enc", self._r2_enc.compute())
+        self.log("val/r2_int", self._r2_int.compute())
+
+
+def build_oracle(kwargs: dict, dm, spec) -> OracleModule:
+    """The module of a training run, its feature statistics fitted on the training rows."""
+    mod = OracleModule(**kwargs, probe_dim=spec.probe_state_dim,
+                       probe_angles=tuple(spec.probe_angles))
+    rows = np.unique(dm.view.frame_rows(dm.train_anchors).ravel())
+    mod.encoder.fit(dm.ds.probe_state[rows])
+    return mod
+
+
+def oracle_planner(module: OracleModule, *, h: int, horizon: int = 0, device: str = "cpu"):
+    """RWM's PathPlanner on probe states instead of images."""
+    from models.planners import PathPlanner
+
+    module = module.to(device).eval()
+
+    def encode(states):
+        return module.encode_states(torch.from_numpy(np.asarray(states, np.float64)).to(device))
+
+    def decode(hist, nxt):
+        return module.unstandardise_blocks(module.idm(hist, nxt)).cpu().numpy()
+
+    m = module.mcfg
+    return PathPlanner(encode, decode, frame_skip=m.frame_skip, history=m.history, h=h,
+                       horizon=horizon, source="probe")
