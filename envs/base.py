@@ -119,6 +119,18 @@ class GoalEnv(gym.Env):
         self.set_state(current)
         return self._goal_image
 
+    def success_between(self, state: Array, goal_state: Array) -> bool:
+        """The env's success test of ``state`` against the goal ``goal_state``, without rendering
+        (the current state and goal are restored)."""
+        keep_state, keep_goal = self.get_state(), self._goal_state
+        try:
+            self.set_state(np.asarray(state, np.float64))
+            self._goal_state = np.asarray(goal_state, np.float64)
+            return bool(self.is_success())
+        finally:
+            self._goal_state = keep_goal
+            self.set_state(keep_state)
+
     @property
     def goal_state(self) -> Array | None:
         return self._goal_state

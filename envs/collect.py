@@ -159,6 +159,15 @@ def collect(
     for side in partial.glob("shard-*.json"):
         side.unlink()
     atomic_write_text(partial / MANIFEST, json.dumps(manifest, indent=2))
+    # what the data are made of (policy, action statistics, object motion, solved starts)
+    from envs.dataset import TrajectoryDataset
+    from envs.provenance import dataset_provenance
+
+    ds = TrajectoryDataset(partial, verify=False)
+    manifest["provenance"] = {"policy": manifest["policy"], **dataset_provenance(
+        env_name, ds.state, ds.probe_state, ds.action, ds.episode)}
+    del ds
+    atomic_write_text(partial / MANIFEST, json.dumps(manifest, indent=2))
     if out.exists():  # an empty or stale folder without manifest
         shutil.rmtree(out)
     os.replace(partial, out)

@@ -99,11 +99,10 @@ def collect(env: EnvOpt, preset: PresetOpt = DEFAULT_PRESET, set_: SetOpt = None
     m = ds.manifest
     typer.echo(f"{cfg.env}: {m['episodes']} episodes, {m['env_steps']} env steps, "
                f"{m['bytes'] / 1e6:.1f} MB, collected in {m['collect_wall_s']} s -> {out}")
-    if cfg.env == "pusht":
-        from envs.pusht import block_motion_stats
+    from envs.provenance import format_provenance
 
-        st = block_motion_stats(ds.state, ds.episode)
-        typer.echo("pusht block motion: " + ", ".join(f"{k}={v:.3f}" for k, v in st.items()))
+    for line in format_provenance(m.get("provenance", {"policy": m.get("policy")})):
+        typer.echo(f"  {line}")
 
 
 @app.command("config")

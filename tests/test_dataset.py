@@ -126,3 +126,39 @@ def test_interrupted_collection_is_not_complete_and_resumes(ds_path, tmp_path, m
     monkeypatch.setattr(col, "_collect_shard", real)
     _collect(out)
     assert TrajectoryDataset(out).content_hash == TrajectoryDataset(ds_path).content_hash
+
+
+def test_manifest_carries_the_data_provenance(tmp_path):
+    from envs.collect import collect
+    from envs.dataset import TrajectoryDataset
+    from envs.provenance import format_provenance
+
+    out = collect("pusht", tmp_path / "ds", episodes=2, episode_steps=60, resolution=16, seed=0,
+                  workers=1, episodes_per_shard=1)
+    ds = TrajectoryDataset(out)
+    prov = ds.manifest["provenance"]
+    assert prov["policy"] == "pusht_expert" and prov["goal_offset"] == 25
+    a = ds.action[~ds.last]
+    np.testing.assert_allclose(prov["actions"]["std"], a.std(0), atol=1e-3)
+    assert all(-1 <= c <= 1 for c in prov["actions"]["lag1_autocorr"])
+    assert prov["actions"]["lag1_autocorr"][0] > 0.3  # expert moves are correlated in time
+    motion = prov["motion_per_goal_offset"]
+    assert set(motion) == {"agent", "block", "block_angle"} and motion["agent"]["unit"] == "px"
+    # the block displacement is measured between rows 25 steps apart of the same episode
+    same = ds.episode[25:] == ds.episode[:-25]
+    d = np.linalg.norm(ds.probe_state[25:, 2:4] - ds.probe_state[:-25, 2:4], axis=1)[same]
+    assert motion["block"]["mean"] == pytest.approx(d.mean(), rel=1e-3)
+    assert 0.0 <= prov["already_solved_frac"] <= 1.0
+    assert prov["already_solved_pairs"] == 2 * (61 - 25)
+    assert any("already solved" in line for line in format_provenance(prov))
+
+
+def test_already_solved_fraction_counts_starts_that_hold_their_goal():
+    from envs import make_env
+    from envs.provenance import already_solved_fraction
+
+    env = make_env("tworoom", resolution=16)
+    states = np.zeros((4, env.get_state().shape[0]))
+    states[:, :2] = [[30.0, 50.0], [30.0, 60.0], [30.0, 150.0], [30.0, 50.0]]
+    # start 0 -> goal row 1 (10 px away: within 16 px) solved; start 1 -> row 2 (90 px) not
+    assert already_solved_fraction(env, states, np.array([0, 1]), goal_offset=1) == 0.5
