@@ -32,24 +32,30 @@ def policy_kwargs(env: str, policy: str, policy_scale: float) -> dict:
     return {"action_scale": policy_scale} if (env, policy) == ("pusht", "weak") else {}
 
 
-def collect_episode(env, policy, seed: int, episode: int, steps: int) -> dict[str, np.ndarray]:
-    """Roll out one episode of ``steps`` env steps; returns its ``steps + 1`` rows."""
+def collect_episode(env, policy, seed: int, episode: int, steps: int,
+                    render_every: int = 1) -> dict[str, np.ndarray]:
+    """Roll out one episode of ``steps`` env steps; returns its ``steps + 1`` rows.
+
+    Only rows whose step is a multiple of ``render_every`` get an image (the others hold a zero
+    frame that nothing reads); the simulation is the same whatever ``render_every``."""
     env_seed, rng = _episode_rng(seed, episode)
     obs, info = env.reset(seed=env_seed)
     policy.reset(env, rng)
+    blank = np.zeros_like(obs["pixels"])
     cols: dict[str, list] = {k: [] for k in ("pixels", "action", "proprio", "state",
                                              "probe_state")}
     for t in range(steps + 1):
         action = policy(env, rng) if t < steps else env.noop_action()
         action = np.clip(np.asarray(action, np.float32), env.action_space.low,
                          env.action_space.high)
-        cols["pixels"].append(obs["pixels"])
-        cols["proprio"].append(obs["proprio"])
+        cols["pixels"].append(obs["pixels"] if t == 0 else
+                              env.render() if t % render_every == 0 else blank)
+        cols["proprio"].append(env.proprio().astype(np.float32))
         cols["state"].append(env.get_state().copy())
         cols["probe_state"].append(env.probe_state().copy())
         cols["action"].append(action)
         if t < steps:
-            obs, *_ = env.step(action)
+            env.advance(action)
     out = {k: np.stack(v) for k, v in cols.items()}
     out["episode"] = np.full(steps + 1, episode, np.int32)
     out["step"] = np.arange(steps + 1, dtype=np.int32)
@@ -58,13 +64,13 @@ def collect_episode(env, policy, seed: int, episode: int, steps: int) -> dict[st
 
 def _collect_shard(args: tuple) -> dict:
     """Worker: collect the episodes of one shard and write it. Runs in a fresh process."""
-    env_name, resolution, seed, steps, episodes, path, policy_name, pkw = args
+    env_name, resolution, seed, steps, episodes, path, policy_name, pkw, render_every = args
     os.environ.setdefault("MUJOCO_GL", "egl")
     from envs import make_env, make_policy
 
     env = make_env(env_name, resolution=resolution)
     policy = make_policy(env_name, policy_name, **pkw)
-    parts = [collect_episode(env, policy, seed, e, steps) for e in episodes]
+    parts = [collect_episode(env, policy, seed, e, steps, render_every) for e in episodes]
     env.close()
     rows = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     entry = write_shard(episode_table(rows), Path(path))
@@ -84,6 +90,7 @@ def collect(
     episodes_per_shard: int = 5,
     policy: str | None = None,
     policy_scale: float = 0.5,
+    render_every: int = 1,
     config: dict | None = None,
     progress: Callable[[int, int], None] | None = None,
 ) -> Path:
@@ -108,7 +115,8 @@ def collect(
             if path.stat().st_size == entry["bytes"]:
                 entries[k] = entry
                 continue
-        jobs.append((k, (env_name, resolution, seed, episode_steps, eps, str(path), policy, pkw)))
+        jobs.append((k, (env_name, resolution, seed, episode_steps, eps, str(path), policy, pkw,
+                     render_every)))
     done = len(entries)
     if progress:
         progress(done, len(groups))
@@ -140,6 +148,7 @@ def collect(
         "env": env_name,
         "env_id": ENVS[env_name],
         "resolution": resolution,
+        "render_every": int(render_every),
         "policy": make_policy(env_name, policy, **pkw).name,
         "policy_kwargs": pkw,
         "seed": seed,

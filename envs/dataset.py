@@ -175,6 +175,9 @@ class TrajectoryDataset:
         self.ep_first = starts[ep_index]
         self.ep_last = ends[ep_index]
         self.last = np.arange(len(self.episode)) == self.ep_last
+        self.render_every = int(m.get("render_every", 1))
+        """Rows whose step is a multiple of this have an image (``data.render_every``)."""
+        self.rendered = self.step % self.render_every == 0
 
     # --- facts --------------------------------------------------------------------------------
     def __len__(self) -> int:
@@ -243,8 +246,12 @@ class SegmentView:
 
     def __init__(self, ds: TrajectoryDataset, frame_skip: int, segment: int, history: int):
         self.ds, self.fs, self.L, self.k = ds, frame_skip, segment, history
+        if frame_skip % ds.render_every:
+            raise DatasetError(f"{ds.root}: frames rendered every {ds.render_every} steps cannot "
+                               f"feed a frame skip of {frame_skip} (it must be a multiple)")
         n = np.arange(len(ds))
-        self.anchors = np.flatnonzero(n + segment * frame_skip <= ds.ep_last)
+        ok = (n + segment * frame_skip <= ds.ep_last) & ds.rendered
+        self.anchors = np.flatnonzero(ok)
 
     def __len__(self) -> int:
         return len(self.anchors)

@@ -51,6 +51,10 @@ class DataConfig:
     """Data-collection policy (``envs.POLICIES``); empty: the env's default (PushT ``expert``,
     the scripted stand-in for DINO-WM's demonstrations; ``weak`` is stable-worldmodel's random
     policy, kept as an ablation)."""
+    render_every: int = 1
+    """Render an image only every this many env steps (the frames training reads when it is a
+    divisor of ``model.frame_skip``); the simulation is unchanged. Cube's arm renders at ~17
+    frames/s on a CPU, so 5 buys five times the data for the same collection time."""
     policy_scale: float = 0.5
     """PushT ``weak`` policy only: its action scale (0.5 moves the block ~34 px per 25 steps)."""
 
@@ -368,6 +372,8 @@ def validate(cfg: Config) -> None:
         (d.episodes >= 1 and d.episode_steps >= 1, "data.episodes and data.episode_steps >= 1"),
         (d.resolution >= 16, "data.resolution must be >= 16"),
         (d.workers >= 1, "data.workers must be >= 1"),
+        (d.render_every >= 1 and m.frame_skip % d.render_every == 0,
+         "data.render_every must be >= 1 and divide model.frame_skip"),
         (e.start_split in ("all", "heldout"), "eval.start_split must be all or heldout"),
         (e.goal_offset >= 1 and e.budget >= 1 and e.episodes >= 1, "eval counts must be >= 1"),
         (p.h >= 1, "plan.h must be >= 1"),

@@ -27,7 +27,7 @@ def ensure_dataset(cfg: Config, runs: Path, *, quiet: bool = False) -> Path:
             cfg.env, out, episodes=d.episodes, episode_steps=d.episode_steps,
             resolution=d.resolution, seed=d.seed, workers=d.workers,
             episodes_per_shard=d.episodes_per_shard, policy=d.policy or None,
-            policy_scale=d.policy_scale,
+            policy_scale=d.policy_scale, render_every=d.render_every,
             config={"env": cfg.env, "data": to_dict(d)},
             progress=lambda done, total: bar.update(done, total, info="shards"),
         )

@@ -86,7 +86,7 @@ def ensure_features(cfg: Config, method: str, seed: int, runs: Path, run_dir: Pa
     if module is None:
         module = load_module(run_dir)
     mc = module.mcfg
-    all_rows = len(ds) <= F.ALL_ROWS_MAX
+    all_rows = len(ds) <= F.ALL_ROWS_MAX and ds.render_every == 1  # only rendered rows else
     fkey = features_key(cfg, method, seed, run_dir, ds, all_rows, mc.frame_skip, mc.segment)
     fhash = stable_hash(fkey, 16)
     out = probe_dir(cfg, method, seed, runs, fkey)

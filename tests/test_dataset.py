@@ -162,3 +162,23 @@ def test_already_solved_fraction_counts_starts_that_hold_their_goal():
     states[:, :2] = [[30.0, 50.0], [30.0, 60.0], [30.0, 150.0], [30.0, 50.0]]
     # start 0 -> goal row 1 (10 px away: within 16 px) solved; start 1 -> row 2 (90 px) not
     assert already_solved_fraction(env, states, np.array([0, 1]), goal_offset=1) == 0.5
+
+
+def test_render_every_keeps_the_simulation_and_renders_only_model_step_frames(tmp_path):
+    full = TrajectoryDataset(collect("tworoom", tmp_path / "a", episodes=2, episode_steps=20,
+                                     resolution=16, seed=3, workers=1, episodes_per_shard=1))
+    sparse = TrajectoryDataset(collect("tworoom", tmp_path / "b", episodes=2, episode_steps=20,
+                                       resolution=16, seed=3, workers=1, episodes_per_shard=1,
+                                       render_every=5))
+    np.testing.assert_array_equal(full.state, sparse.state)
+    np.testing.assert_array_equal(full.action, sparse.action)
+    np.testing.assert_array_equal(full.proprio, sparse.proprio)
+    assert sparse.render_every == 5 and full.render_every == 1
+    np.testing.assert_array_equal(sparse.rendered, sparse.step % 5 == 0)
+    rows = np.flatnonzero(sparse.rendered)
+    np.testing.assert_array_equal(full.pixels(rows), sparse.pixels(rows))
+    assert not sparse.pixels(np.flatnonzero(~sparse.rendered)).any()  # never rendered
+    view = SegmentView(sparse, frame_skip=5, segment=2, history=3)
+    assert np.all(sparse.rendered[view.frame_rows(view.anchors)])  # training reads images only
+    with pytest.raises(DatasetError, match="multiple"):
+        SegmentView(sparse, frame_skip=2, segment=2, history=1)
