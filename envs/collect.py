@@ -64,11 +64,11 @@ def collect_episode(env, policy, seed: int, episode: int, steps: int,
 
 def _collect_shard(args: tuple) -> dict:
     """Worker: collect the episodes of one shard and write it. Runs in a fresh process."""
-    env_name, resolution, seed, steps, episodes, path, policy_name, pkw, render_every = args
+    env_name, resolution, seed, steps, episodes, path, policy_name, pkw, render_every, ekw = args
     os.environ.setdefault("MUJOCO_GL", "egl")
     from envs import make_env, make_policy
 
-    env = make_env(env_name, resolution=resolution)
+    env = make_env(env_name, resolution=resolution, **ekw)
     policy = make_policy(env_name, policy_name, **pkw)
     parts = [collect_episode(env, policy, seed, e, steps, render_every) for e in episodes]
     env.close()
@@ -91,6 +91,7 @@ def collect(
     policy: str | None = None,
     policy_scale: float = 0.5,
     render_every: int = 1,
+    env_kwargs: dict | None = None,
     config: dict | None = None,
     progress: Callable[[int, int], None] | None = None,
 ) -> Path:
@@ -116,7 +117,7 @@ def collect(
                 entries[k] = entry
                 continue
         jobs.append((k, (env_name, resolution, seed, episode_steps, eps, str(path), policy, pkw,
-                     render_every)))
+                     render_every, dict(env_kwargs or {}))))
     done = len(entries)
     if progress:
         progress(done, len(groups))
@@ -149,6 +150,7 @@ def collect(
         "env_id": ENVS[env_name],
         "resolution": resolution,
         "render_every": int(render_every),
+        "env_kwargs": dict(env_kwargs or {}),
         "policy": make_policy(env_name, policy, **pkw).name,
         "policy_kwargs": pkw,
         "seed": seed,

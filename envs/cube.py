@@ -117,7 +117,8 @@ class Cube(GoalEnv):
         max_episode_steps=200,
     )
 
-    def __init__(self, resolution: int = 64, render_mode: str | None = "rgb_array"):
+    def __init__(self, resolution: int = 64, render_mode: str | None = "rgb_array",
+                 supersample: int = 1):
         self.action_space = gym.spaces.Box(-1.0, 1.0, (5,), np.float32)
         super().__init__(resolution, render_mode)
         self._ogb = CubeEnv(
@@ -145,7 +146,8 @@ class Cube(GoalEnv):
         target_geoms = [int(g) for g in self._ogb._cube_target_geom_ids_list[0]]
         for gid in target_geoms:  # OGBench's goal-cube marker: never visible
             m.geom_rgba[gid, 3] = 0.0
-        self._renderer = MujocoRenderer(m, self.resolution, CAMERA, hidden_geoms=target_geoms)
+        self._renderer = MujocoRenderer(m, self.resolution, CAMERA, hidden_geoms=target_geoms,
+                                        supersample=supersample)
 
     # --- state --------------------------------------------------------------------------------
     def get_state(self) -> Array:

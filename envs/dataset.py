@@ -196,6 +196,12 @@ class TrajectoryDataset:
         return int(self.manifest["resolution"])
 
     @property
+    def env_kwargs(self) -> dict:
+        """Keyword arguments the env was built with (rendering options); evaluation and probe
+        renders use the same."""
+        return dict(self.manifest.get("env_kwargs", {}))
+
+    @property
     def action_dim(self) -> int:
         return self.action.shape[1]
 

@@ -42,28 +42,35 @@ class MujocoRenderer:
         resolution: int,
         camera: str | int,
         hidden_geoms: Iterable[int] = (),
+        supersample: int = 1,
     ):
         self.resolution = int(resolution)
+        self.supersample = max(1, int(supersample))
+        side = self.resolution * self.supersample
         model.vis.quality.shadowsize = 0
         model.vis.quality.offsamples = 0
         # The offscreen framebuffer must be at least as large as the frame.
-        model.vis.global_.offwidth = max(int(model.vis.global_.offwidth), self.resolution)
-        model.vis.global_.offheight = max(int(model.vis.global_.offheight), self.resolution)
+        model.vis.global_.offwidth = max(int(model.vis.global_.offwidth), side)
+        model.vis.global_.offheight = max(int(model.vis.global_.offheight), side)
         self._option = mujoco.MjvOption()
         for gid in hidden_geoms:
             model.geom_group[int(gid)] = HIDDEN_GROUP
         self._option.geomgroup[HIDDEN_GROUP] = 0
         self._camera = camera if isinstance(camera, str) else int(camera)
-        self._renderer: mujoco.Renderer | None = mujoco.Renderer(
-            model, self.resolution, self.resolution
-        )
+        self._renderer: mujoco.Renderer | None = mujoco.Renderer(model, side, side)
 
     def render(self, data: mujoco.MjData) -> np.ndarray:
         """The frame of ``data`` as uint8 ``(H, W, 3)`` (a fresh array)."""
         if self._renderer is None:
             raise RuntimeError("render() called after close()")
         self._renderer.update_scene(data, camera=self._camera, scene_option=self._option)
-        return np.array(self._renderer.render(), dtype=np.uint8, copy=True)
+        img = self._renderer.render()
+        k = self.supersample
+        if k == 1:
+            return np.array(img, dtype=np.uint8, copy=True)
+        r = self.resolution
+        mean = img.reshape(r, k, r, k, 3).mean(axis=(1, 3), dtype=np.float32)
+        return np.round(mean).astype(np.uint8)
 
     def close(self) -> None:
         """Free the GL context; safe to call more than once."""

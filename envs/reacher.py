@@ -92,7 +92,8 @@ class Reacher(GoalEnv):
         probe_angles=(0, 1),
     )
 
-    def __init__(self, resolution: int = 64, render_mode: str | None = "rgb_array"):
+    def __init__(self, resolution: int = 64, render_mode: str | None = "rgb_array",
+                 supersample: int = 1):
         self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
         super().__init__(resolution, render_mode)
         self.physics = dmc_reacher.Physics.from_xml_string(*dmc_reacher.get_model_and_assets())
@@ -107,7 +108,8 @@ class Reacher(GoalEnv):
         self._q_low = np.where(limited, rng[:, 0], -np.pi)
         self._q_high = np.where(limited, rng[:, 1], np.pi)
         target = self.model.geom("target").id
-        self._renderer = MujocoRenderer(self.model, self.resolution, CAMERA, hidden_geoms=[target])
+        self._renderer = MujocoRenderer(self.model, self.resolution, CAMERA, hidden_geoms=[target],
+                                        supersample=supersample)
 
     # --- state --------------------------------------------------------------------------------
     def get_state(self) -> Array:

@@ -55,6 +55,10 @@ class DataConfig:
     """Render an image only every this many env steps (the frames training reads when it is a
     divisor of ``model.frame_skip``); the simulation is unchanged. Cube's arm renders at ~17
     frames/s on a CPU, so 5 buys five times the data for the same collection time."""
+    supersample: int = 1
+    """MuJoCo envs (Cube, Reacher): render at this many times the resolution and average down
+    (antialiasing; the software renderer's multisampling is off for speed). Evaluation renders
+    its observations and goal images the same way (the dataset records it)."""
     policy_scale: float = 0.5
     """PushT ``weak`` policy only: its action scale (0.5 moves the block ~34 px per 25 steps)."""
 
@@ -372,6 +376,8 @@ def validate(cfg: Config) -> None:
         (d.episodes >= 1 and d.episode_steps >= 1, "data.episodes and data.episode_steps >= 1"),
         (d.resolution >= 16, "data.resolution must be >= 16"),
         (d.workers >= 1, "data.workers must be >= 1"),
+        (d.supersample >= 1 and (d.supersample == 1 or cfg.env in ("cube", "reacher")),
+         "data.supersample must be >= 1, and > 1 only for the MuJoCo envs (cube, reacher)"),
         (d.render_every >= 1 and m.frame_skip % d.render_every == 0,
          "data.render_every must be >= 1 and divide model.frame_skip"),
         (e.start_split in ("all", "heldout"), "eval.start_split must be all or heldout"),

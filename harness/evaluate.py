@@ -46,12 +46,15 @@ class EpisodeResult:
 
 def run_episodes(env_name: str, planner, starts: np.ndarray, goals: np.ndarray, *,
                  resolution: int, budget: int, goal_offset: int, num_envs: int,
-                 keep_frames: int = 0, progress=None) -> list[EpisodeResult]:
-    """Run one episode per (start state, goal state) pair, ``num_envs`` at a time."""
+                 keep_frames: int = 0, progress=None, env_kwargs: dict | None = None
+                 ) -> list[EpisodeResult]:
+    """Run one episode per (start state, goal state) pair, ``num_envs`` at a time; the envs are
+    built with ``env_kwargs`` (the dataset's rendering options)."""
     from envs import make_env
 
     fs, k = planner.frame_skip, planner.history
-    envs = [make_env(env_name, resolution=resolution) for _ in range(min(num_envs, len(starts)))]
+    envs = [make_env(env_name, resolution=resolution, **(env_kwargs or {}))
+            for _ in range(min(num_envs, len(starts)))]
     a_low, a_high = envs[0].action_space.low, envs[0].action_space.high
     noop = envs[0].noop_action()
     results: list[EpisodeResult] = []

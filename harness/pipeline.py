@@ -28,6 +28,7 @@ def ensure_dataset(cfg: Config, runs: Path, *, quiet: bool = False) -> Path:
             resolution=d.resolution, seed=d.seed, workers=d.workers,
             episodes_per_shard=d.episodes_per_shard, policy=d.policy or None,
             policy_scale=d.policy_scale, render_every=d.render_every,
+            env_kwargs={"supersample": d.supersample} if d.supersample > 1 else {},
             config={"env": cfg.env, "data": to_dict(d)},
             progress=lambda done, total: bar.update(done, total, info="shards"),
         )
@@ -139,7 +140,7 @@ def evaluate(cfg: Config, method: str, seed: int, runs: Path, *, quiet: bool = F
         label = f"eval {cfg.env} {method} s{seed} e{es}"
         with Bar(label, len(starts)) as bar:
             res = run_episodes(cfg.env, planner, ds.state[starts], ds.state[goals],
-                               resolution=ds.resolution, budget=ev.budget,
+                               resolution=ds.resolution, env_kwargs=ds.env_kwargs, budget=ev.budget,
                                goal_offset=ev.goal_offset, num_envs=ev.num_envs,
                                keep_frames=ev.strips if es == ev.eval_seeds[0] else 0,
                                progress=lambda d: bar.update(d))

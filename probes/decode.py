@@ -128,7 +128,7 @@ def decode_strip(env_name: str, ds, feats, state_probe, episodes: np.ndarray, pa
     from_z = state_probe.predict(feats.z[seg])  # (L+1, Q)
     from_path = from_z.copy()
     from_path[1:-1] = state_probe.predict(feats.ztilde[m])  # (L-1, Q)
-    env = make_env(env_name, resolution=ds.resolution)
+    env = make_env(env_name, resolution=ds.resolution, **ds.env_kwargs)
     ref = ds.state if env_name == "cube" else None
     try:
         def render(pred: np.ndarray) -> list[np.ndarray]:

@@ -181,3 +181,22 @@ def test_sampled_starts_and_probe(env):
         assert np.array_equal(env.probe_state(), wrap_angle(s[:2]))
     with pytest.raises(ValueError):
         env.set_state(np.zeros(3))
+
+
+def test_supersampled_frames_are_block_means_of_a_larger_render():
+    big = Reacher(resolution=4 * RES)
+    small = Reacher(resolution=RES, supersample=4)
+    state = np.array([0.4, -1.1, 0.0, 0.0])
+    big.set_state(state)
+    small.set_state(state)
+    hi = big.render().astype(np.float32)  # (4R, 4R, 3)
+    want = np.round(hi.reshape(RES, 4, RES, 4, 3).mean(axis=(1, 3))).astype(np.uint8)
+    got = small.render()
+    assert got.shape == (RES, RES, 3)
+    assert np.abs(got.astype(int) - want.astype(int)).max() <= 1
+    # antialiased: the thin arm leaves intermediate values, not just arm and background
+    plain = Reacher(resolution=RES)
+    plain.set_state(state)
+    assert len(np.unique(got.reshape(-1, 3), axis=0)) > len(np.unique(plain.render().reshape(-1, 3), axis=0))
+    for e in (big, small, plain):
+        e.close()
