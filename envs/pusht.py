@@ -515,6 +515,8 @@ class PushTExpertPolicy(CollectPolicy):
         rot_weight: float = 1.0,
         dist_cost: float = 0.3,
         around_radius: float = 95.0,
+        slow_radius: float = 0.0,
+        slow_min: float = 0.3,
     ):
         self.noise_std, self.noise_corr = float(noise_std), float(noise_corr)
         self.max_move, self.push_speed, self.push_tol = float(max_move), float(push_speed), \
@@ -523,6 +525,7 @@ class PushTExpertPolicy(CollectPolicy):
         self.target_radius, self.target_steps = float(target_radius), int(target_steps)
         self.rot_weight, self.dist_cost = float(rot_weight), float(dist_cost)
         self.around_radius = float(around_radius)
+        self.slow_radius, self.slow_min = float(slow_radius), float(slow_min)
         self.k = float(np.sqrt(T_MOMENT))  # radius of gyration (mass 1)
         self.contacts, self.normals = _contact_candidates()  # (K, 2), (K, 2) body frame
         self._t = self._phase_t = 0
@@ -595,7 +598,12 @@ class PushTExpertPolicy(CollectPolicy):
         normal = rot @ self.normals[self._contact]
         pre = s[2:4] + rot @ self.contacts[self._contact] + normal * (AGENT_RADIUS + 2.0)
         if np.linalg.norm(pre - agent) < self.push_tol:  # push, steering back onto the contact
-            move = (pre - normal * self.push_speed * ACTION_SCALE - agent) / ACTION_SCALE
+            speed = self.push_speed
+            if self.slow_radius > 0:  # slow down near the target pose, as a person does
+                err = np.linalg.norm(self._target[:2] - s[2:4]) + self.k * angle_error(
+                    self._target[2], s[4])
+                speed *= float(np.clip(err / self.slow_radius, self.slow_min, 1.0))
+            move = (pre - normal * speed * ACTION_SCALE - agent) / ACTION_SCALE
         else:  # go to the contact, around the block if the straight way touches it
             way = pre
             if not self._clear(agent, pre, s):

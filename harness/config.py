@@ -83,6 +83,10 @@ class ModelConfig:
     """IDM observation history k: the IDM sees z_{i-k+1..i} and z_{i+1}."""
     segment: int = 5
     """Segment length u - t in model steps for the constructed path."""
+    segment_min: int = 0
+    """If in 1..segment-1, each training sample's path ends after a length drawn uniformly in
+    segment_min..segment (the planner's shrinking horizon asks the IDM for paths of every length
+    up to the goal); 0: every path is ``segment`` long (the paper is silent)."""
     frame_skip: int = 5
     """Env steps per model step; the action of a model step is the block of frame_skip actions."""
     loss_int: bool = True
@@ -369,6 +373,7 @@ def validate(cfg: Config) -> None:
         (m.consist_stopgrad in ("none", "encoded", "constructed"),
          "model.consist_stopgrad must be none, encoded or constructed"),
         (m.segment >= 2, "model.segment must be >= 2"),
+        (0 <= m.segment_min <= m.segment, "model.segment_min must be in 0..model.segment"),
         (m.history >= 1, "model.history must be >= 1"),
         (m.frame_skip >= 1, "model.frame_skip must be >= 1"),
         (m.loss_int or m.loss_enc or m.loss_consist, "at least one RWM loss term must be on"),

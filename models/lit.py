@@ -90,6 +90,15 @@ class WorldModelModule(L.LightningModule):
             raise FloatingPointError(f"non-finite training loss at step {self.global_step}")
 
 
+def segment_lengths(m, n: int, device) -> torch.Tensor | None:
+    """Per-sample path lengths for one training batch: uniform in
+    ``model.segment_min .. model.segment`` (None when they are equal: the fixed length)."""
+    lo = m.segment_min if m.segment_min > 0 else m.segment
+    if lo >= m.segment:
+        return None
+    return torch.randint(lo, m.segment + 1, (n,), device=device)
+
+
 class RWMModule(WorldModelModule):
     """Encoder + IDM trained with L_int, L_enc and L_consist (switchable)."""
 
@@ -109,7 +118,8 @@ class RWMModule(WorldModelModule):
         return rwm_losses(z, batch["actions"], self.idm, history=m.history,
                           use_int=m.loss_int, use_enc=m.loss_enc, use_consist=m.loss_consist,
                           lambda_enc=m.lambda_enc, lambda_consist=m.lambda_consist,
-                          consist_stopgrad=m.consist_stopgrad)
+                          consist_stopgrad=m.consist_stopgrad,
+                          lengths=segment_lengths(m, len(z), z.device))
 
     def training_step(self, batch, batch_idx):
         out = self.losses(batch)

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from models.lit import R2, WorldModelModule
+from models.lit import R2, WorldModelModule, segment_lengths
 from models.rwm import IDM, rwm_losses
 
 
@@ -86,7 +86,8 @@ class OracleModule(WorldModelModule):
             return rwm_losses(z, batch["actions"], self.idm, history=m.history,
                               use_int=m.loss_int, use_enc=m.loss_enc,
                               use_consist=m.loss_consist, lambda_enc=m.lambda_enc,
-                              lambda_consist=m.lambda_consist)
+                              lambda_consist=m.lambda_consist,
+                              lengths=segment_lengths(m, len(z), z.device))
         return rwm_losses(z, batch["actions"], self.idm, history=m.history)
 
     def training_step(self, batch, batch_idx):

@@ -71,29 +71,62 @@ class RWMLosses:
     pred_enc: torch.Tensor  # (B, L, A) actions decoded on encoded pairs
 
 
+def construct_to(seg: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
+    """Paths of per-sample length: seg (B, L+1, D) encodings, lengths (B,) in 1..L ->
+    (B, L+1, D) with point i = (1 - i/l) z_t + (i/l) z_{t+l} for i <= l and z_{t+l} beyond."""
+    L = seg.shape[1] - 1
+    z_u = seg[torch.arange(len(seg), device=seg.device), lengths]  # (B, D)
+    i = torch.arange(L + 1, device=seg.device, dtype=seg.dtype)
+    a = (i[None, :] / lengths[:, None].to(seg.dtype)).clamp(max=1.0)  # (B, L+1)
+    return (1 - a)[..., None] * seg[:, :1] + a[..., None] * z_u[:, None]
+
+
+def _masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean squared error over the elements of the steps where ``mask`` (B, L) is set."""
+    err = ((pred.float() - target.float()) ** 2).mean(-1)  # (B, L)
+    return (err * mask).sum() / mask.sum().clamp_min(1.0)
+
+
 def rwm_losses(z: torch.Tensor, actions: torch.Tensor, idm: IDM, *, history: int,
                use_int: bool = True, use_enc: bool = True, use_consist: bool = True,
                lambda_enc: float = 1.0, lambda_consist: float = 1.0,
-               consist_stopgrad: str = "none") -> RWMLosses:
-    """z (B, k-1 + L + 1, D): history frames then the segment's encodings; actions (B, L, A)."""
+               consist_stopgrad: str = "none",
+               lengths: torch.Tensor | None = None) -> RWMLosses:
+    """z (B, k-1 + L + 1, D): history frames then the segment's encodings; actions (B, L, A).
+
+    ``lengths`` (B,), optional: each sample's path ends at its encoding ``t + lengths[b]``
+    (1..L) instead of ``t + L``; L_int and L_consist then count that path's steps only (the
+    planner's shrinking horizon asks for paths of every length up to L)."""
     k = history
     L = z.shape[1] - k
     seg = z[:, k - 1:]  # (B, L+1, D) encoded points z_t .. z_u
-    path = construct(seg[:, 0], seg[:, -1], L)  # (B, L+1, D) constructed points
+    if lengths is None:
+        path = construct(seg[:, 0], seg[:, -1], L)  # (B, L+1, D) constructed points
+        mask = None
+    else:
+        path = construct_to(seg, lengths)
+        mask = (torch.arange(L, device=z.device)[None, :] < lengths[:, None]).float()  # (B, L)
     zero = z.new_zeros(())
     h_e, n_e = idm_windows(z, k)
     pred_enc = idm(h_e, n_e)  # (B, L, A)
     l_enc = F.mse_loss(pred_enc, actions) if use_enc else zero
     h_c, n_c = idm_windows(torch.cat([z[:, : k - 1], path], 1), k)
     pred_int = idm(h_c, n_c)
-    l_int = F.mse_loss(pred_int, actions) if use_int else zero
+    if not use_int:
+        l_int = zero
+    else:
+        l_int = F.mse_loss(pred_int, actions) if mask is None else \
+            _masked_mse(pred_int, actions, mask)
     if use_consist and L >= 2:
         zc, ze = path[:, 1:-1], seg[:, 1:-1]
         if consist_stopgrad == "encoded":
             ze = ze.detach()
         elif consist_stopgrad == "constructed":
             zc = zc.detach()
-        l_con = F.mse_loss(zc.float(), ze.float())
+        if mask is None:
+            l_con = F.mse_loss(zc.float(), ze.float())
+        else:  # interior points 1..l-1 of each path
+            l_con = _masked_mse(zc, ze, mask[:, 1:])
     else:
         l_con = zero
     total = (l_int if use_int else zero) + lambda_enc * l_enc * use_enc \

@@ -157,3 +157,33 @@ def test_nan_loss_is_recorded_as_failed(tmp_path, smoke_cfg):
     assert read_json(tmp_path / "run" / "status.json")["state"] == "failed"
     with pytest.raises(TrainingFailed, match="failed before"):
         train(cfg, "rwm", 0, ds, tmp_path / "run")
+
+
+def test_paths_of_per_sample_length():
+    from models.rwm import construct_to
+
+    B, L, D = 3, 4, 2
+    seg = torch.arange(B * (L + 1) * D, dtype=torch.float32).reshape(B, L + 1, D)
+    lengths = torch.tensor([4, 2, 1])
+    path = construct_to(seg, lengths)
+    torch.testing.assert_close(path[0], construct(seg[:1, 0], seg[:1, 4], 4)[0])
+    torch.testing.assert_close(path[1, :3], construct(seg[1:2, 0], seg[1:2, 2], 2)[0])
+    torch.testing.assert_close(path[1, 3:], seg[1, 2].expand(2, D))  # held at its endpoint
+    torch.testing.assert_close(path[2, 1], seg[2, 1])
+
+
+def test_variable_lengths_mask_the_steps_beyond_each_path():
+    torch.manual_seed(0)
+    B, L, D, A = 4, 3, 5, 2
+    idm = IDM(D, K, A, hidden=16)
+    z = torch.randn(B, K - 1 + L + 1, D)
+    acts = torch.randn(B, L, A)
+    full = rwm_losses(z, acts, idm, history=K, lengths=torch.full((B,), L))
+    fixed = rwm_losses(z, acts, idm, history=K)
+    torch.testing.assert_close(full.int, fixed.int)  # length L everywhere: the fixed loss
+    torch.testing.assert_close(full.consist, fixed.consist)
+    short = rwm_losses(z, acts, idm, history=K, lengths=torch.full((B,), 1))
+    # one-step paths end at z_{t+1}: L_int is the IDM on the first encoded step only
+    first = ((fixed.pred_enc[:, 0] - acts[:, 0]) ** 2).mean()
+    torch.testing.assert_close(short.int, first)
+    assert short.consist == 0
