@@ -26,12 +26,27 @@ _ENTRY = {
     "cube": "envs.cube:Cube",
     "reacher": "envs.reacher:Reacher",
 }
-_POLICY = {
-    "pusht": "envs.pusht:PushTWeakPolicy",
-    "tworoom": "envs.tworoom:TwoRoomNoisyExpert",
-    "cube": "envs.cube:CubeNoisyOracle",
-    "reacher": "envs.base:RandomPolicy",
+POLICIES: dict[str, dict[str, str]] = {
+    "pusht": {"weak": "envs.pusht:PushTWeakPolicy"},
+    "tworoom": {"expert": "envs.tworoom:TwoRoomNoisyExpert"},
+    "cube": {"oracle": "envs.cube:CubeNoisyOracle"},
+    "reacher": {"random": "envs.base:RandomPolicy"},
 }
+"""The data-collection policies of each env (``data.policy``), with string entry points."""
+
+DEFAULT_POLICY: dict[str, str] = {
+    "pusht": "weak",
+    "tworoom": "expert",
+    "cube": "oracle",
+    "reacher": "random",
+}
+"""The policy the presets collect with (``make_config`` writes it into ``data.policy``)."""
+
+POLICY_FIELDS: dict[tuple[str, str], dict[str, str]] = {
+    ("pusht", "weak"): {"action_scale": "policy_scale"},
+}
+"""(env, policy) -> {policy keyword: the ``data`` field passed to it}; the fields a policy reads
+(and so the only policy fields in its dataset's key)."""
 
 for _name, _id in ENVS.items():
     if _id not in gym.registry:
@@ -69,6 +84,26 @@ def make_env(name: str, resolution: int = 64, **kwargs):
     return env_class(name)(resolution=resolution, **kwargs)
 
 
-def make_policy(name: str, **kwargs):
-    """The data-collection policy of an env, as PROTOCOL.md describes."""
-    return _load(_POLICY[env_name(name)])(**kwargs)
+def check_policy(env: str, policy: str) -> None:
+    """Raise ConfigError unless ``policy`` is one of ``env``'s collection policies."""
+    from envs.config import ConfigError
+
+    valid = POLICIES[env_name(env)]
+    if policy not in valid:
+        raise ConfigError(f"unknown data.policy {policy!r} for {env}; choose from "
+                          f"{', '.join(valid)}")
+
+
+def policy_kwargs(env: str, data) -> dict:
+    """The keyword arguments the policy of ``data`` (a DataConfig) takes from it."""
+    fields = POLICY_FIELDS.get((env_name(env), data.policy), {})
+    return {kw: getattr(data, f) for kw, f in fields.items()}
+
+
+def make_policy(name: str, policy: str | None = None, **kwargs):
+    """A data-collection policy of an env (default: the env's default policy), as PROTOCOL.md
+    describes."""
+    env = env_name(name)
+    policy = DEFAULT_POLICY[env] if policy is None else policy
+    check_policy(env, policy)
+    return _load(POLICIES[env][policy])(**kwargs)

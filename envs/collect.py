@@ -19,17 +19,15 @@ from pathlib import Path
 
 import numpy as np
 
-from envs.dataset import MANIFEST, SCHEMA_VERSION, atomic_write_text, episode_table, write_shard
+from envs.config import DataConfig
+from envs.dataset import MANIFEST, SCHEMA_VERSION, episode_table, write_shard
+from envs.files import atomic_write_text
 
 
 def _episode_rng(seed: int, episode: int) -> tuple[int, np.random.Generator]:
     ss = np.random.SeedSequence([seed, episode])
     env_seed = int(ss.generate_state(1)[0])
     return env_seed, np.random.default_rng(ss.spawn(1)[0])
-
-
-def policy_kwargs(env: str, policy_scale: float) -> dict:
-    return {"action_scale": policy_scale} if env == "pusht" else {}
 
 
 def collect_episode(env, policy, seed: int, episode: int, steps: int) -> dict[str, np.ndarray]:
@@ -58,12 +56,12 @@ def collect_episode(env, policy, seed: int, episode: int, steps: int) -> dict[st
 
 def _collect_shard(args: tuple) -> dict:
     """Worker: collect the episodes of one shard and write it. Runs in a fresh process."""
-    env_name, resolution, seed, steps, episodes, path, pkw = args
+    env_name, resolution, seed, steps, episodes, path, policy_name, pkw = args
     os.environ.setdefault("MUJOCO_GL", "egl")
     from envs import make_env, make_policy
 
     env = make_env(env_name, resolution=resolution)
-    policy = make_policy(env_name, **pkw)
+    policy = make_policy(env_name, policy_name, **pkw)
     parts = [collect_episode(env, policy, seed, e, steps) for e in episodes]
     env.close()
     rows = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
@@ -72,29 +70,23 @@ def _collect_shard(args: tuple) -> dict:
     return entry
 
 
-def collect(
-    env_name: str,
-    out: str | Path,
-    *,
-    episodes: int,
-    episode_steps: int,
-    resolution: int,
-    seed: int,
-    workers: int = 1,
-    episodes_per_shard: int = 5,
-    policy_scale: float = 0.5,
-    config: dict | None = None,
-    progress: Callable[[int, int], None] | None = None,
-) -> Path:
-    """Collect a dataset into ``out`` (a folder that must not exist yet, or be complete)."""
-    from envs import ENVS, env_spec, make_policy
+def collect(env_name: str, data: DataConfig, out: str | Path, *,
+            progress: Callable[[int, int], None] | None = None) -> Path:
+    """Collect the dataset of ``data`` into ``out`` (a folder that must not exist yet, or be
+    complete); ``progress(shards_done, shards)`` is called as shards finish."""
+    from envs import ENVS, check_policy, env_spec, make_policy, policy_kwargs
+    from envs import env_name as normalise
 
+    env_name = normalise(env_name)
+    check_policy(env_name, data.policy)
     out = Path(out)
     if (out / MANIFEST).exists():
         return out
     partial = out.with_name(out.name + ".partial")
     partial.mkdir(parents=True, exist_ok=True)
-    pkw = policy_kwargs(env_name, policy_scale)
+    episodes, episode_steps, seed = data.episodes, data.episode_steps, data.seed
+    resolution, episodes_per_shard, workers = data.resolution, data.episodes_per_shard, data.workers
+    pkw = policy_kwargs(env_name, data)
     groups = [list(range(i, min(i + episodes_per_shard, episodes)))
               for i in range(0, episodes, episodes_per_shard)]
     jobs, entries = [], {}
@@ -106,7 +98,8 @@ def collect(
             if path.stat().st_size == entry["bytes"]:
                 entries[k] = entry
                 continue
-        jobs.append((k, (env_name, resolution, seed, episode_steps, eps, str(path), pkw)))
+        jobs.append((k, (env_name, resolution, seed, episode_steps, eps, str(path), data.policy,
+                         pkw)))
     done = len(entries)
     if progress:
         progress(done, len(groups))
@@ -138,7 +131,7 @@ def collect(
         "env": env_name,
         "env_id": ENVS[env_name],
         "resolution": resolution,
-        "policy": make_policy(env_name, **pkw).name,
+        "policy": make_policy(env_name, data.policy, **pkw).name,
         "policy_kwargs": pkw,
         "seed": seed,
         "episodes": episodes,
@@ -150,7 +143,7 @@ def collect(
         "bytes": sum(s["bytes"] for s in shards),
         "collect_wall_s": round(wall, 2),
         "content_hash": hashlib.sha256(content.encode()).hexdigest()[:16],
-        "config": config or {},
+        "config": {"env": env_name, "data": data.model_dump(mode="json")},
         "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
         "shards": shards,
     }

@@ -22,7 +22,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -42,12 +41,6 @@ def sha256_file(path: Path, chunk: int = 1 << 22) -> str:
         while block := f.read(chunk):
             h.update(block)
     return h.hexdigest()
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def episode_table(rows: dict[str, np.ndarray]) -> pa.Table:
@@ -89,14 +82,6 @@ def write_shard(table: pa.Table, path: Path) -> dict:
         "bytes": path.stat().st_size,
         "sha256": sha256_file(path),
     }
-
-
-@dataclass(frozen=True)
-class Split:
-    """Row indices of a split (train/val) of a dataset."""
-
-    train: np.ndarray
-    val: np.ndarray
 
 
 class TrajectoryDataset:

@@ -75,22 +75,24 @@ def _train_rate(args: tuple) -> dict:
 
     from harness.config import from_dict, to_dict
     from harness.logs import quiet_libraries
-    from harness.pipeline import load_dataset
+    from harness.stages import open_dataset
 
     mode, cfg_dict, runs, steps, threads = args
     torch.set_num_threads(threads)
     quiet_libraries()
     cfg = from_dict(cfg_dict)
-    ds = load_dataset(cfg, Path(runs), verify=False)
+    ds = open_dataset(cfg, Path(runs), verify=False)
     from models.data import SegmentDataModule
     from models.lit import RWMModule
 
     m, t = cfg.model, cfg.train
-    dm = SegmentDataModule(ds, frame_skip=m.frame_skip, segment=m.segment, history=m.history,
-                           batch_size=t.batch_size, val_frac=t.val_frac, seed=0, num_workers=0)
+    dm = SegmentDataModule(ds, frame_skip=m.frame_skip, segment=cfg.rwm.segment,
+                           history=m.history, batch_size=t.batch_size, val_frac=t.val_frac,
+                           seed=0, num_workers=0)
     torch.manual_seed(0)
-    module = RWMModule(model=to_dict(m), train=to_dict(t), resolution=ds.resolution,
-                       action_dim=ds.action_dim, total_steps=steps + 2)
+    module = RWMModule(model=to_dict(m), rwm=to_dict(cfg.rwm), train=to_dict(t),
+                       resolution=ds.resolution, action_dim=ds.action_dim,
+                       total_steps=steps + 2)
     warm = 2
     if mode == "lightning":
         import lightning as L
@@ -129,17 +131,17 @@ def _train_rate(args: tuple) -> dict:
             "peak_rss_mb": rss}
 
 
-def bench_train(env: str = "pusht", preset: str = "quick", steps: int = 20, threads: int = 1,
-                runs: Path | None = None, overrides: list[str] | None = None) -> list[dict]:
-    """Training samples/s through Lightning and through a plain torch loop of the same model,
-    measured in the same run, and peak memory."""
-    from harness.config import apply_overrides, make_config, to_dict
-    from harness.pipeline import ensure_dataset
+def bench_train(cfg, steps: int = 20, threads: int = 1, runs: Path | None = None) -> list[dict]:
+    """Training samples/s of RWM on the dataset of ``cfg`` (collected first if missing) through
+    Lightning and through a plain torch loop of the same model, measured in the same run, and
+    peak memory."""
+    from harness.config import to_dict
     from harness.runs import runs_root
+    from harness.stages import collect
 
-    cfg = apply_overrides(make_config(preset, env), overrides or [])
     root = runs_root(runs)
-    ensure_dataset(cfg, root)
+    collect(cfg, root)
+    env, preset = cfg.env, cfg.preset
     ctx = get_context("spawn")
     rows = []
     for mode in ("plain", "lightning"):

@@ -19,7 +19,7 @@ import torch
 from rich.console import Console
 from rich.table import Table
 
-from harness.config import Config, make_config, to_dict
+from harness.config import Config, to_dict
 from models.planners import PlanContext
 
 console = Console()
@@ -51,12 +51,12 @@ def _planners(cfg: Config, action_dim: int, device: str) -> list[tuple[str, obje
     kw = dict(model=to_dict(cfg.model), train=to_dict(cfg.train),
               resolution=cfg.data.resolution, action_dim=action_dim, total_steps=1)
     torch.manual_seed(0)
-    rwm = RWMModule(**kw)
-    lewm = LeWMModule(**kw)
-    gcidm = GCIDMModule(**kw, lewm_hparams=dict(lewm.hparams))
+    rwm = RWMModule(**kw, rwm=to_dict(cfg.rwm))
+    lewm = LeWMModule(**kw, lewm=to_dict(cfg.lewm))
+    gcidm = GCIDMModule(**kw, gcidm=to_dict(cfg.gcidm), lewm_hparams=dict(lewm.hparams))
     p = cfg.plan
     return [
-        (f"RWM h={p.h}", rwm_planner(rwm, h=p.h, horizon=p.horizon, device=device)),
+        (f"RWM h={p.h}", rwm_planner(rwm, p, device=device)),
         (f"LeWM CEM {p.cem_samples}x{p.cem_iters}", cem_planner(lewm, p, seed=0, device=device)),
         ("GC-IDM", gcidm_planner(gcidm, p, device=device)),
     ]
@@ -79,18 +79,14 @@ def _time(planner, ctx: PlanContext, repeats: int, device: str) -> tuple[float, 
     return float(np.median(wall)), float(np.median(cpu)), steps
 
 
-def bench_plan(env: str = "tworoom", preset: str = "quick", episodes_batch: int = 10,
-               repeats: int = 5, runs: Path | None = None, *, cfg: Config | None = None,
-               device: str = "cpu", threads: int = 0) -> list[dict]:
-    """Measure and print latency per replan and per executed env step; return the rows.
-
-    ``cfg`` (default ``make_config(preset, env)``) may carry overrides; ``threads`` > 0 sets
-    torch's thread count; with ``runs`` the rows are also written to
-    ``runs/bench/plan-<env>-<preset>.json``.
+def bench_plan(cfg: Config, episodes_batch: int = 10, repeats: int = 5,
+               runs: Path | None = None, *, device: str = "cpu", threads: int = 0) -> list[dict]:
+    """Measure and print latency per replan and per executed env step of the modules of
+    ``cfg``'s size; return the rows. ``threads`` > 0 sets torch's thread count; with ``runs``
+    the rows are also written to ``runs/bench/plan-<env>-<preset>.json``.
     """
     from envs import make_env
 
-    cfg = cfg or make_config(preset, env)
     if threads > 0:
         torch.set_num_threads(threads)
     e = make_env(cfg.env, resolution=cfg.data.resolution)
@@ -137,7 +133,7 @@ def bench_plan(env: str = "tworoom", preset: str = "quick", episodes_batch: int 
                   "wall time) against RWM at the same batch size; cpu "
                   "ms = process CPU time (all threads), the robust figure on a busy machine.")
     if runs is not None:
-        from harness.runs import write_json
+        from envs.files import write_json
 
         out = Path(runs) / "bench" / f"plan-{cfg.env}-{cfg.preset}.json"
         out.parent.mkdir(parents=True, exist_ok=True)

@@ -1,7 +1,8 @@
-"""The ``harness`` command. It parses arguments and calls plain functions of the library.
+"""The ``harness`` command. It parses arguments and calls plain functions of the library; it is
+the only code that imports ``sweeps`` and ``reports``.
 
-Bad input (unknown env, preset, method, override key, bad value) is one line on stderr and exit
-code 2, never a traceback.
+Bad input (unknown env, preset, method, experiment, override key, bad value) is one line on
+stderr and exit code 2, never a traceback; a failed cell is exit code 1 (completed cells kept).
 """
 
 from __future__ import annotations
@@ -19,8 +20,10 @@ import typer  # noqa: E402
 from harness.config import (  # noqa: E402
     DEFAULT_PRESET,
     PRESETS,
+    SECTIONS,
     ConfigError,
     apply_overrides,
+    describe,
     make_config,
 )
 from harness.logs import quiet_libraries  # noqa: E402
@@ -67,15 +70,15 @@ PresetOpt = Annotated[str, typer.Option("--preset", help=f"One of {', '.join(PRE
 SetOpt = Annotated[list[str] | None, typer.Option("--set", help="Override, e.g. "
                                                   "--set train.lr=1e-3 (repeatable).")]
 EnvOpt = Annotated[str, typer.Option("--env", help="pusht, tworoom, cube or reacher.")]
+MethodOpt = Annotated[str, typer.Option("--method", help="rwm, lewm or gcidm (eval also: "
+                                        "random, noop).")]
+EnvsOpt = Annotated[list[str] | None, typer.Option("--env", help="Restrict to these envs "
+                                                   "(repeatable).")]
 
 
 def _config(env: str, preset: str, overrides: list[str] | None):
-    from envs import ENVS
-
     if preset not in PRESETS:
         raise ConfigError(f"unknown preset {preset!r}; choose from {', '.join(PRESETS)}")
-    if env not in ENVS and env not in ENVS.values():
-        raise ConfigError(f"unknown env {env!r}; choose from {', '.join(ENVS)}")
     return apply_overrides(make_config(preset, env), overrides or [])
 
 
@@ -85,20 +88,60 @@ def _runs(runs: Path | None) -> Path:
     return runs_root(runs)
 
 
+def _seed_override(seed: int | None) -> list[str]:
+    return [] if seed is None else [f"eval.train_seeds={seed}"]
+
+
+def _build(jobs, root: Path) -> Path:
+    """Run a cell's jobs in this process; a failure is exit code 1 with its reason."""
+    from harness.scheduler import run_jobs
+
+    failures = run_jobs(jobs, root)
+    if failures:
+        fail("; ".join(f"{k}: {v}" for k, v in failures.items()), code=1)
+    return jobs[-1].folder
+
+
+def _run_experiment(name: str, root: Path, workers: int, **kw) -> Path:
+    """Plan and run an experiment, print its tables (``reports.tables``); exit code 1 when a
+    cell failed."""
+    from harness.experiments import plan, run
+    from reports import results, tables
+
+    p = plan(name, runs=root, **kw)
+    quiet_libraries()
+    out = run(p, root, workers=workers)
+    rs = results.read(out)
+    typer.echo(tables.protocol_line(rs.meta))
+    if rs.usable:
+        for t in tables.experiment_tables(rs.experiment, rs.df, published=False):
+            typer.echo(tables.to_text(t))
+    failures = rs.meta.get("failures") or {}
+    for k, v in failures.items():
+        typer.echo(f"failed cell {k}: {v}", err=True)
+    typer.echo(f"results: {out / rs.meta['rows']} ({rs.meta.get('wall_s')} s)")
+    if failures:
+        fail(f"{len(failures)} job(s) failed (listed above); completed cells are kept", code=1)
+    return out
+
+
+# --- the stages ----------------------------------------------------------------------------------
 @app.command()
 @guarded
 def collect(env: EnvOpt, preset: PresetOpt = DEFAULT_PRESET, set_: SetOpt = None,
             runs: RunsOpt = None):
     """Collect the offline dataset of one env (skipped when a complete one exists)."""
     from envs.dataset import TrajectoryDataset
-    from harness.pipeline import ensure_dataset
+    from harness.scheduler import cell_jobs
 
     cfg = _config(env, preset, set_)
-    out = ensure_dataset(cfg, _runs(runs))
+    root = _runs(runs)
+    out = _build(cell_jobs(cfg, "", 0, root, "collect"), root)
     ds = TrajectoryDataset(out, verify=False)
     m = ds.manifest
     typer.echo(f"{cfg.env}: {m['episodes']} episodes, {m['env_steps']} env steps, "
-               f"{m['bytes'] / 1e6:.1f} MB, collected in {m['collect_wall_s']} s -> {out}")
+               f"{m['bytes'] / 1e6:.1f} MB, policy {m['policy']}, collected in "
+               f"{m['collect_wall_s']} s -> {out}")
     if cfg.env == "pusht":
         from envs.pusht import block_motion_stats
 
@@ -113,8 +156,6 @@ def show_config(env: EnvOpt = "pusht", preset: PresetOpt = DEFAULT_PRESET, set_:
     from rich.console import Console
     from rich.table import Table
 
-    from harness.config import SECTIONS, describe
-
     cfg = _config(env, preset, set_)
     con = Console()
     for section in SECTIONS:
@@ -123,13 +164,9 @@ def show_config(env: EnvOpt = "pusht", preset: PresetOpt = DEFAULT_PRESET, set_:
         t.add_column("value")
         t.add_column("meaning", overflow="fold")
         sub = getattr(cfg, section)
-        for name, _default, doc in describe(section):
+        for name, doc in describe(section):
             t.add_row(f"{section}.{name}", repr(getattr(sub, name)), doc)
         con.print(t)
-
-
-MethodOpt = Annotated[str, typer.Option("--method", help="rwm, lewm or gcidm (eval also: "
-                                        "random, noop).")]
 
 
 @app.command("train")
@@ -137,24 +174,23 @@ MethodOpt = Annotated[str, typer.Option("--method", help="rwm, lewm or gcidm (ev
 def train_cmd(env: EnvOpt, method: MethodOpt = "rwm", preset: PresetOpt = DEFAULT_PRESET,
               seed: Annotated[int, typer.Option("--seed", help="Training seed.")] = 0,
               set_: SetOpt = None, runs: RunsOpt = None):
-    """Train a model (resumes an interrupted run; a finished run is not retrained)."""
-    from harness.config import METHODS
-    from harness.pipeline import ensure_model
-    from harness.runs import read_json
-    from models.train import TrainingFailed
+    """Train a model (collecting its dataset first; resumes an interrupted run; a finished run is
+    not retrained)."""
+    from envs.files import read_json
+    from harness.scheduler import cell_jobs
+    from models.methods import METHODS
 
     if method not in METHODS:
         raise UsageError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
     cfg = _config(env, preset, set_)
+    root = _runs(runs)
     quiet_libraries()
-    try:
-        out = ensure_model(cfg, method, seed, _runs(runs))
-    except TrainingFailed as e:
-        fail(str(e), code=1)
+    out = _build(cell_jobs(cfg, method, seed, root, "train"), root)
     summ = read_json(out / "summary.json", {})
     keys = [k for k in summ if k.startswith("val/")]
     typer.echo(f"{cfg.env} {method} seed {seed}: {summ.get('steps')} steps in "
-               f"{summ.get('wall_s')} s; " + ", ".join(f"{k}={summ[k]:.4f}" for k in keys))
+               f"{summ.get('wall_s')} s on {summ.get('device')}; "
+               + ", ".join(f"{k}={summ[k]:.4f}" for k in keys))
     typer.echo(f"run folder: {out}")
 
 
@@ -164,77 +200,109 @@ def eval_cmd(env: EnvOpt, method: MethodOpt = "rwm", preset: PresetOpt = DEFAULT
              seed: Annotated[int | None, typer.Option("--seed", help="Training seed (default: "
                                                       "every eval.train_seeds).")] = None,
              set_: SetOpt = None, runs: RunsOpt = None):
-    """Evaluate a method under the protocol (trains what is missing) and print its SR."""
-    import pandas as pd
-
-    from harness.config import METHODS, REFERENCE_METHODS
-    from harness.experiments import protocol_line
-    from harness.pipeline import evaluate
-    from models.train import TrainingFailed
-    from reports.aggregate import sr_table, wide
-
-    if method not in METHODS + REFERENCE_METHODS:
-        raise UsageError(f"unknown method {method!r}; choose from "
-                         f"{', '.join(METHODS + REFERENCE_METHODS)}")
-    cfg = _config(env, preset, set_)
-    seeds = [seed] if seed is not None else list(cfg.eval.train_seeds)
-    root = _runs(runs)
-    quiet_libraries()
-    try:
-        dirs = [evaluate(cfg, method, s, root) for s in seeds]
-    except TrainingFailed as e:
-        fail(str(e), code=1)
-    df = pd.concat([pd.read_parquet(d / "episodes.parquet") for d in dirs])
-    typer.echo(protocol_line(cfg, seeds))
-    for label, hard in (("all goals", False), ("hard goals", True)):
-        typer.echo(f"SR % ({label}):")
-        typer.echo(wide(sr_table(df, hard_only=hard)).to_string())
-    for d in dirs:
-        typer.echo(f"results: {d / 'episodes.parquet'}")
+    """Evaluate a method under the protocol (collecting and training what is missing) and print
+    its SR; the rows go to a results folder that ``harness report`` shows."""
+    _run_experiment("table1", _runs(runs), 0, preset=preset, envs=[env], methods=[method],
+                    references=False, overrides=list(set_ or []) + _seed_override(seed))
 
 
-EXPERIMENTS = ("table1", "table3", "closeloop", "probes")
+@app.command("probe")
+@guarded
+def probe_cmd(env: EnvOpt, method: Annotated[str, typer.Option(
+                  "--method", help="Encoder to probe: rwm or lewm.")] = "rwm",
+              preset: PresetOpt = DEFAULT_PRESET,
+              seed: Annotated[int | None, typer.Option("--seed", help="Training seed of the "
+                                                       "model (default: the probes' own).")]
+              = None,
+              set_: SetOpt = None, runs: RunsOpt = None):
+    """Frozen-encoder state and action probes of one model (R^2 on an episode-split validation
+    set, on z and on the constructed z~) and its physical-state decoding strip; the rows go to
+    a results folder that ``harness report`` shows."""
+    out = _run_experiment("probes", _runs(runs), 0, preset=preset, envs=[env],
+                          methods=[method], overrides=list(set_ or []) + _seed_override(seed))
+    typer.echo(f"decoding strips: {out / 'strips'}")
 
 
 @app.command("run")
 @guarded
-def run_cmd(experiment: Annotated[str, typer.Argument(help=", ".join(EXPERIMENTS))],
-            preset: PresetOpt = DEFAULT_PRESET,
-            env: Annotated[list[str] | None, typer.Option("--env", help="Restrict to these "
-                                                          "envs (repeatable).")] = None,
+def run_cmd(experiment: Annotated[str, typer.Argument(help="table1, table3, closeloop or "
+                                                      "probes.")],
+            preset: PresetOpt = DEFAULT_PRESET, env: EnvsOpt = None,
             method: Annotated[list[str] | None, typer.Option("--method", help="Restrict to "
                                                              "these methods.")] = None,
             set_: SetOpt = None, runs: RunsOpt = None,
             workers: Annotated[int, typer.Option(help="Parallel stage processes.")] = 2):
-    """Run an experiment end to end (collect, train, evaluate), skipping completed stages."""
-    from envs import ENVS, env_name
-    from harness.config import METHODS
+    """Run an experiment end to end (collect, train, evaluate or probe), skipping completed
+    stages."""
+    if workers < 1:
+        raise UsageError(f"--workers must be >= 1, got {workers}")
+    _run_experiment(experiment, _runs(runs), workers, preset=preset, envs=env, methods=method,
+                    overrides=list(set_ or []))
 
-    if experiment not in EXPERIMENTS:
-        raise UsageError(f"unknown experiment {experiment!r}; choose from {', '.join(EXPERIMENTS)}")
+
+# --- sweeps and the report -----------------------------------------------------------------------
+@app.command("sweep")
+@guarded
+def sweep_cmd(
+    study: Annotated[str, typer.Option("--study", help="Study name (see --list).")] = "default",
+    preset: PresetOpt = DEFAULT_PRESET,
+    n_trials: Annotated[int | None, typer.Option(
+        "--n-trials", help="Total COMPLETE+PRUNED trials wanted (default: the grid size, or 20 "
+                           "for a TPE study). Trials already in storage count.")] = None,
+    storage: Annotated[str | None, typer.Option(
+        "--storage", help="RDB URL (postgresql://, mysql://, sqlite:///) shared by workers on "
+                          "many machines, or a journal file path (default: "
+                          "<runs>/sweeps/<study>-<preset>/journal.log).")] = None,
+    workers: Annotated[int, typer.Option(
+        "--workers", help="Worker processes on this machine (one torch thread each).")] = 2,
+    env: Annotated[list[str] | None, typer.Option(
+        "--env", help="Envs of the objective (default: the study's).")] = None,
+    set_: Annotated[list[str] | None, typer.Option(
+        "--set", help="Config override for every trial (repeatable).")] = None,
+    runs: RunsOpt = None,
+    list_: Annotated[bool, typer.Option("--list", help="List the studies and exit.")] = False,
+):
+    """Run an Optuna study over the pipeline; rerunning the same command continues it."""
+    from harness.sweep_summary import print_summary
+    from sweeps.studies import STUDIES, get_study
+    from sweeps.worker import run_sweep
+
+    if list_:
+        for s in STUDIES.values():
+            space = "; ".join(f"{k} in {v}" for k, v in s.space.items())
+            kind = f"grid of {s.grid_size}" if s.is_grid else "TPE"
+            typer.echo(f"{s.name}: {s.description} [{kind}; envs {', '.join(s.envs)}; "
+                       f"{space}]")
+        return
     if preset not in PRESETS:
-        raise ConfigError(f"unknown preset {preset!r}; choose from {', '.join(PRESETS)}")
-    try:
-        envs = [env_name(e) for e in (env or list(ENVS))]
-    except ValueError as e:
-        raise UsageError(str(e)) from None
-    for m in method or []:
-        if m not in METHODS:
-            raise UsageError(f"unknown method {m!r}; choose from {', '.join(METHODS)}")
-    for e in envs:  # validate overrides before any work starts
-        _config(e, preset, set_)
-    from harness.experiments import run_experiment
-
-    out = run_experiment(experiment, preset=preset, envs=envs if env else None,
-                         methods=list(method or METHODS),
-                         runs=_runs(runs), overrides=list(set_ or []), workers=workers)
-    from harness.runs import read_json
-
-    failed = read_json(Path(out) / "meta.json", {}).get("failures") or {}
-    if failed:
-        fail(f"{len(failed)} cell(s) failed (listed above); completed cells are kept", code=1)
+        raise UsageError(f"unknown preset {preset!r}; choose from {', '.join(PRESETS)}")
+    get_study(study)  # unknown or bad study: one line, exit 2
+    res = run_sweep(study, preset=preset, n_trials=n_trials, storage=storage, workers=workers,
+                    runs=_runs(runs), envs=env, overrides=list(set_ or []))
+    print_summary(res)
 
 
+@app.command("report")
+@guarded
+def report_cmd(runs: RunsOpt = None, out: Annotated[Path | None, typer.Option(
+                   "--out", help="Report folder (default <runs>/report).")] = None):
+    """Build index.html (self-contained) plus the .md/.tex tables and PNG figures from the
+    result folders (``<runs>/results/*``)."""
+    from reports.html import PART_LABEL, build
+
+    root = _runs(runs)
+    rep = build(root, out if out is not None else root / "report")
+    typer.echo(f"report: {rep.index}")
+    if rep.present:
+        typer.echo("present: " + ", ".join(PART_LABEL.get(p, p) for p in rep.present))
+    if rep.missing:
+        typer.echo("missing (no results yet): " + ", ".join(PART_LABEL.get(p, p)
+                                                            for p in rep.missing))
+    for e in rep.errors:
+        typer.echo(f"could not read {e}", err=True)
+
+
+# --- benchmarks ----------------------------------------------------------------------------------
 @bench_app.command("collect")
 @guarded
 def bench_collect(env: Annotated[list[str] | None, typer.Option("--env")] = None,
@@ -253,27 +321,34 @@ def bench_train_cmd(env: EnvOpt = "pusht", preset: PresetOpt = DEFAULT_PRESET,
     """Training samples/s through Lightning vs a plain torch loop (same model), peak memory."""
     from harness.bench import bench_train
 
-    _config(env, preset, set_)
-    bench_train(env=env, preset=preset, steps=steps, threads=threads, runs=runs,
-                overrides=list(set_ or []))
+    bench_train(_config(env, preset, set_), steps=steps, threads=threads, runs=_runs(runs))
 
 
-def _register_plugins() -> None:
-    """Commands that live in their own modules (probe, sweep, report) register themselves."""
-    import importlib
+@bench_app.command("plan")
+@guarded
+def bench_plan_cmd(
+    env: EnvOpt = "tworoom",
+    preset: Annotated[str, typer.Option("--preset", help="smoke, quick or paper (the encoder "
+                                        "size and CEM budget).")] = "quick",
+    batch: Annotated[int, typer.Option("--batch", help="Episodes per planner call for the "
+                                       "batched measurement (also measured: 1).")] = 10,
+    repeats: Annotated[int, typer.Option("--repeats", help="Timed calls per cell (median "
+                                         "reported, after one warm-up).")] = 5,
+    set_: SetOpt = None,
+    device: Annotated[str, typer.Option("--device", help="torch device.")] = "cpu",
+    threads: Annotated[int, typer.Option("--threads", help="torch threads (0: torch's "
+                                         "default).")] = 0,
+    runs: Annotated[Path | None, typer.Option("--runs", help="If given, also write the rows to "
+                                              "RUNS/bench/.")] = None,
+):
+    """Latency per replan and per executed env step of RWM, LeWM CEM and GC-IDM, with ratios
+    against RWM (untrained modules of the preset's size; no dataset needed)."""
+    from harness.bench_plan import bench_plan
 
-    for mod in ("harness.cli_bench", "harness.cli_probe", "harness.cli_sweep",
-                "harness.cli_report"):
-        try:
-            m = importlib.import_module(mod)
-        except ModuleNotFoundError as e:
-            if e.name != mod:
-                raise
-            continue
-        m.register(app, bench_app, guarded=guarded, config=_config, runs=_runs)
-
-
-_register_plugins()
+    if batch < 1 or repeats < 1:
+        raise UsageError("--batch and --repeats must be >= 1")
+    bench_plan(_config(env, preset, set_), episodes_batch=batch, repeats=repeats,
+               runs=_runs(runs) if runs is not None else None, device=device, threads=threads)
 
 
 def main():  # console-script entry point

@@ -1,247 +1,272 @@
-"""Experiments as a set of stage jobs (collect, train, eval) with dependencies, run by a small
-process-pool scheduler: completed artifacts are skipped, interrupted ones resume, and two
-1-thread processes share a 2-core machine (faster than one 2-thread process).
+"""Every experiment, as a small spec over one runner.
+
+An experiment's cells are env x method x training seed x tag; a tag is a named set of config
+overrides (Table 3's loss sets, the closed-loop intervals). :func:`plan` resolves a spec into
+cells and the stage jobs that build them (collect -> train -> eval or probe; jobs that build the
+same artifact are merged, so the dataset of all tags, or the model that every h evaluates, is
+built once), :func:`run` runs them and writes the results folder::
+
+    <runs>/results/<experiment>-<preset>[-<hash of non-default choices>]/
+        episodes.parquet (probes.parquet)   the cells' rows, with columns ``cell`` and ``tag``
+        strips/<cell>.png                   the episode (or decoding) strip of each cell
+        meta.json                           the contract the report reads (RESULTS_SCHEMA)
+
+``meta.json`` holds ``schema_version``, the experiment, preset, envs, methods, seeds, tags and
+overrides, the protocol fields, the resolved config of every cell (by cell id), the strip paths
+(relative to the results folder), the failures and the wall time.
+
+To add an experiment, add an :class:`Experiment` to :data:`EXPERIMENTS`; to add a method, add it
+to ``models.methods`` (the experiments pick up every learned method by default).
 """
 
 from __future__ import annotations
 
-import os
+import shutil
 import time
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from multiprocessing import get_context
 from pathlib import Path
 
-import pandas as pd
+from envs import ENVS, env_name
+from envs.files import write_json, write_parquet
+from harness.config import Config, ConfigError, apply_overrides, make_config, to_dict
+from harness.runs import suffixed
+from harness.scheduler import Job, cell_jobs, merge, run_jobs
+from models.methods import METHODS, REFERENCES
 
-from harness.config import (
-    METHODS,
-    REFERENCE_METHODS,
-    Config,
-    apply_overrides,
-    from_dict,
-    make_config,
-    to_dict,
-)
-from harness.progress import Bar, console
-from harness.runs import dataset_dir, eval_dir, model_dir, read_json, write_json
+RESULTS_SCHEMA = 1
+"""Version of the results folder's layout and ``meta.json`` (bump on a breaking change)."""
+
+LOSS_SETS: dict[str, tuple[bool, bool, bool]] = {
+    "int": (True, False, False),
+    "enc+consist": (False, True, True),
+    "int+enc": (True, True, False),
+    "int+consist": (True, False, True),
+    "all": (True, True, True),
+}
+"""Table 3's loss sets: name -> (L_int, L_enc, L_consist) switched on (``all`` is the default)."""
+
+H_VALUES: tuple[int, ...] = (5, 10, 15, 20, 25)
+"""The paper's closed-loop intervals h (env steps between two replans)."""
+
+ABLATION_SEED = 3072
+"""The paper's training seed for every ablation (Table 3, closed-loop interval, probes)."""
+
+
+def loss_set_overrides(name: str) -> tuple[str, ...]:
+    """The ``rwm.loss_*`` overrides of a Table 3 loss set."""
+    flags = LOSS_SETS[name]
+    return tuple(f"rwm.loss_{term}={str(on).lower()}"
+                 for term, on in zip(("int", "enc", "consist"), flags))
+
+
+# --- which training seeds an experiment runs -------------------------------------------------------
+SeedRule = Callable[[Config, bool], list[int]]
+"""(config, whether the user set eval.train_seeds) -> the training seeds of the cells."""
+
+
+def all_train_seeds(cfg: Config, explicit: bool) -> list[int]:
+    return list(cfg.eval.train_seeds)
+
+
+def ablation_seeds(cfg: Config, explicit: bool) -> list[int]:
+    """The paper's ablation seed 3072, unless the user sets ``eval.train_seeds``."""
+    return list(cfg.eval.train_seeds) if explicit else [ABLATION_SEED]
+
+
+def reused_seed(cfg: Config, explicit: bool) -> list[int]:
+    """3072 where the preset trains it (paper), else the preset's first training seed, so the
+    probes reuse Table 1's models; the user's ``eval.train_seeds`` if set."""
+    ts = list(cfg.eval.train_seeds)
+    return ts if explicit else [ABLATION_SEED if ABLATION_SEED in ts else ts[0]]
 
 
 @dataclass(frozen=True)
-class Job:
-    kind: str  # collect | train | eval
-    env: str
-    method: str = ""
-    seed: int = 0
-    tag: str = ""  # distinguishes configs of one env (e.g. a loss set or an h value)
-    deps: tuple = field(default=(), compare=False)
+class Experiment:
+    """The cells of an experiment: env x method x training seed x tag."""
+
+    name: str
+    description: str
+    stage: str = "eval"
+    """The last stage of every cell: ``eval`` (rows in episodes.parquet) or ``probe``."""
+    methods: tuple[str, ...] = tuple(METHODS)
+    """Its learned methods (default: every method of ``models.methods``)."""
+    references: bool = False
+    """Also evaluate the reference rows (random, noop) once per env and tag."""
+    envs: tuple[str, ...] = tuple(ENVS)
+    """Its envs when ``--env`` is not given."""
+    tags: dict[str, tuple[str, ...]] = field(default_factory=lambda: {"": ()})
+    """Tag -> the config overrides of its cells ("" : none)."""
+    seeds: SeedRule = all_train_seeds
 
     @property
-    def key(self) -> tuple:
-        return (self.kind, self.env, self.method, self.seed, self.tag)
-
-    def label(self) -> str:
-        parts = [self.kind, self.env, self.method, f"s{self.seed}" if self.kind != "collect"
-                 else "", self.tag]
-        return " ".join(p for p in parts if p)
+    def rows_file(self) -> str:
+        return "probes.parquet" if self.stage == "probe" else "episodes.parquet"
 
 
-def _job_done(job: Job, cfg: Config, runs: Path) -> bool:
-    if job.kind == "collect":
-        return (dataset_dir(cfg, runs) / "manifest.json").exists()
-    if job.kind == "train":
-        return (model_dir(cfg, job.method, job.seed, runs) / "model.ckpt").exists()
-    return read_json(eval_dir(cfg, job.method, job.seed, runs) / "status.json", {}).get(
-        "state") == "done"
+EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
+    Experiment("table1", "Table 1: every method on every env, with the random and no-op floors",
+               references=True),
+    Experiment("table3", "Table 3: RWM trained with each loss set (PushT)", methods=("rwm",),
+               envs=("pusht",), tags={n: loss_set_overrides(n) for n in LOSS_SETS},
+               seeds=ablation_seeds),
+    Experiment("closeloop", "Closed-loop interval: one RWM per env evaluated at each h",
+               methods=("rwm",), tags={f"h{h}": (f"plan.h={h}",) for h in H_VALUES},
+               seeds=ablation_seeds),
+    Experiment("probes", "Frozen-encoder state and action probes of RWM and LeWM",
+               stage="probe", methods=("rwm", "lewm"), seeds=reused_seed),
+    # scaling: RWM trained at several budgets, e.g.
+    # Experiment("scaling", "RWM SR against training steps", methods=("rwm",),
+    #            tags={f"steps{n}": (f"train.max_steps={n}",) for n in (200, 800, 3200)}),
+)}
+"""``harness run NAME`` runs ``EXPERIMENTS[NAME]``."""
+
+PROTOCOL_FIELDS = {
+    "eval": ("eval.goal_offset", "eval.budget", "eval.episodes", "eval.eval_seeds",
+             "eval.start_split", "plan.h", "plan.horizon"),
+    "probe": ("probe.epochs", "probe.hidden", "probe.lr", "probe.batch_size", "probe.val_frac"),
+}
+"""The protocol fields of a results folder's ``meta.json``, by the experiment's last stage."""
 
 
-def _run_job(kind: str, cfg_dict: dict, method: str, seed: int, runs: str) -> float:
-    """Worker entry point (a fresh spawned process, one torch thread)."""
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    import torch
-
-    torch.set_num_threads(1)
-    from harness.logs import quiet_libraries
-    from harness.pipeline import ensure_dataset, ensure_model, evaluate
-
-    quiet_libraries()
-    cfg, root = from_dict(cfg_dict), Path(runs)
-    t0 = time.perf_counter()
-    if kind == "collect":
-        ensure_dataset(cfg, root)
-    elif kind == "train":
-        ensure_model(cfg, method, seed, root)
-    else:
-        evaluate(cfg, method, seed, root)
-    return time.perf_counter() - t0
+def experiment(name: str) -> Experiment:
+    if name not in EXPERIMENTS:
+        raise ConfigError(f"unknown experiment {name!r}; choose from {', '.join(EXPERIMENTS)}")
+    return EXPERIMENTS[name]
 
 
-def run_jobs(jobs: list[Job], cfgs: dict[tuple, Config], runs: Path, workers: int,
-             title: str) -> dict[tuple, str]:
-    """Run jobs respecting deps with at most ``workers`` processes; return failures by key."""
-    todo = [j for j in jobs if not _job_done(j, cfgs[(j.env, j.tag)], runs)]
-    done_keys = {j.key for j in jobs} - {j.key for j in todo}
-    failures: dict[tuple, str] = {}
-    if not todo:
-        return failures
-    ctx = get_context("spawn")
-    running: dict = {}
-    with Bar(title, len(todo)) as bar, ProcessPoolExecutor(max(1, workers), mp_context=ctx) as pool:
-        finished = 0
-        while todo or running:
-            ready = [j for j in todo if all(d in done_keys for d in j.deps)]
-            blocked = [j for j in todo if any(d in failures for d in j.deps)]
-            for j in blocked:
-                failures[j.key] = "dependency failed"
-                todo.remove(j)
-                finished += 1
-            for j in ready:
-                if len(running) >= max(1, workers):
-                    break
-                cfg = cfgs[(j.env, j.tag)]
-                fut = pool.submit(_run_job, j.kind, to_dict(cfg), j.method, j.seed, str(runs))
-                running[fut] = j
-                todo.remove(j)
-            if not running:
-                if todo:  # nothing runnable: a dependency that is not part of the job list
-                    for j in todo:
-                        failures[j.key] = "unmet dependency"
-                    todo.clear()
-                break
-            bar.update(finished, info=", ".join(j.label() for j in running.values()))
-            complete, _ = wait(list(running), return_when=FIRST_COMPLETED)
-            for fut in complete:
-                j = running.pop(fut)
-                finished += 1
-                try:
-                    fut.result()
-                    done_keys.add(j.key)
-                except KeyboardInterrupt:
-                    raise
-                except Exception as e:  # recorded per cell; the table marks it
-                    failures[j.key] = f"{type(e).__name__}: {e}"
-                    console.print(f"[red]failed[/red] {j.label()}: {e}")
-            bar.update(finished, info=", ".join(j.label() for j in running.values()))
-    return failures
+@dataclass(frozen=True)
+class Cell:
+    id: str
+    env: str
+    method: str
+    seed: int
+    tag: str
+    cfg: Config
+    folder: Path
+    """Its final artifact (an eval or a probe folder)."""
 
 
-def cell_jobs(env: str, methods: list[str], seeds: list[int], tag: str = "",
-              ref_seed: int | None = None) -> list[Job]:
-    """collect + train + eval jobs for one env config; reference rows evaluated once."""
-    col = Job("collect", env, tag=tag)
-    jobs = [col]
-    for m in methods:
-        for s in (seeds if m in METHODS else [seeds[0] if ref_seed is None else ref_seed]):
-            if m in METHODS:
-                deps = [col.key]
-                if m == "gcidm":
-                    lewm = Job("train", env, "lewm", s, tag, deps=(col.key,))
-                    if lewm not in jobs:
-                        jobs.append(lewm)
-                    deps.append(lewm.key)
-                tr = Job("train", env, m, s, tag, deps=tuple(deps))
-                if tr not in jobs:
-                    jobs.append(tr)
-                jobs.append(Job("eval", env, m, s, tag, deps=(tr.key,)))
-            else:
-                jobs.append(Job("eval", env, m, s, tag, deps=(col.key,)))
-    return jobs
+@dataclass(frozen=True)
+class Plan:
+    """An experiment resolved for one preset, envs, methods and overrides."""
+
+    spec: Experiment
+    preset: str
+    envs: list[str]
+    methods: list[str]
+    seeds: list[int]
+    overrides: list[str]
+    cells: list[Cell]
+    jobs: list[Job]
+    out: Path
+    """The results folder."""
 
 
-def collect_episodes(jobs: list[Job], cfgs: dict, runs: Path) -> pd.DataFrame:
-    frames = []
-    for j in jobs:
-        if j.kind != "eval":
-            continue
-        p = eval_dir(cfgs[(j.env, j.tag)], j.method, j.seed, runs) / "episodes.parquet"
-        if p.exists():
-            df = pd.read_parquet(p)
-            df["tag"] = j.tag
-            frames.append(df)
-    return pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()
+def _get(cfg: Config, key: str):
+    section, name = key.split(".", 1)
+    return getattr(getattr(cfg, section), name)
 
 
-def write_results(name: str, df: pd.DataFrame, runs: Path, meta: dict) -> Path:
-    out = runs / "results" / name
-    out.mkdir(parents=True, exist_ok=True)
-    tmp = out / "episodes.parquet.tmp"
-    df.to_parquet(tmp, index=False)
-    tmp.replace(out / "episodes.parquet")
-    write_json(out / "meta.json", meta)
+def plan(name: str, *, preset: str, runs: Path, envs: list[str] | None = None,
+         methods: list[str] | None = None, references: bool | None = None,
+         overrides: list[str] | tuple[str, ...] = ()) -> Plan:
+    """Resolve experiment ``name`` into cells, jobs and its results folder. ``envs``/``methods``
+    default to the experiment's, ``references`` to whether it has the reference rows."""
+    spec = experiment(name)
+    runs, overrides = Path(runs), list(overrides or ())
+    try:
+        env_list = [env_name(e) for e in (envs or spec.envs)]
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+    method_list = list(methods or spec.methods)
+    refs = spec.references if references is None else references
+    valid = spec.methods + (REFERENCES if spec.stage == "eval" else ())
+    for m in method_list:
+        if m not in valid:
+            raise ConfigError(f"unknown method {m!r} for {name}; choose from {', '.join(valid)}")
+    learned = [m for m in method_list if m in METHODS]
+    ref_rows = [m for m in method_list if m in REFERENCES]
+    ref_rows += [m for m in REFERENCES if refs and m not in ref_rows]
+    explicit = any(o.split("=", 1)[0].strip() == "eval.train_seeds" for o in overrides)
+    cfgs = {}
+    for e in env_list:
+        base = apply_overrides(make_config(preset, e), overrides)
+        for tag, extra in spec.tags.items():
+            cfgs[(e, tag)] = apply_overrides(base, list(extra))
+    seeds = spec.seeds(next(iter(cfgs.values())), explicit)
+    cells, jobs = [], []
+    for (e, tag), cfg in cfgs.items():
+        for m in learned + ref_rows:
+            for s in (seeds if m in METHODS else seeds[:1]):
+                cj = cell_jobs(cfg, m, s, runs, spec.stage)
+                cid = f"{e}-{m}-s{s}" + (f"-{tag}" if tag else "")
+                cells.append(Cell(cid, e, m, s, tag, cfg, cj[-1].folder))
+                jobs += cj
+    choices = {}
+    if env_list != [env_name(e) for e in spec.envs]:
+        choices["envs"] = env_list
+    if learned + ref_rows != list(spec.methods) + (list(REFERENCES) if spec.references else []):
+        choices["methods"] = learned + ref_rows
+    if overrides:
+        choices["overrides"] = overrides
+    out = runs / "results" / suffixed(f"{name}-{preset}", choices)
+    return Plan(spec, preset, env_list, learned + ref_rows, seeds, overrides, cells,
+                merge(jobs), out)
+
+
+def _protocol(p: Plan) -> dict:
+    """Each protocol field's value, or the list of its values where the cells differ."""
+    out = {}
+    for key in PROTOCOL_FIELDS[p.spec.stage]:
+        vals = []
+        for c in p.cells:
+            v = _get(c.cfg, key)
+            v = list(v) if isinstance(v, tuple) else v
+            if v not in vals:
+                vals.append(v)
+        out[key] = vals[0] if len(vals) == 1 else vals
+    out["train_seeds"] = p.seeds
+    if p.spec.stage == "eval":
+        out["success"] = "any step within the budget"
     return out
 
 
-def protocol_line(cfg: Config, seeds) -> str:
-    ev = cfg.eval
-    return (f"protocol: preset={cfg.preset} goal_offset={ev.goal_offset} budget={ev.budget} "
-            f"episodes/eval-seed={ev.episodes} eval_seeds={list(ev.eval_seeds)} "
-            f"train_seeds={list(seeds)} start_split={ev.start_split} h={cfg.plan.h} "
-            f"horizon={'shrinking' if cfg.plan.horizon == 0 else cfg.plan.horizon} "
-            f"success=any step")
+def run(p: Plan, runs: Path, workers: int = 2) -> Path:
+    """Run a plan's jobs (``workers`` processes; 0: in this process), then gather the cells'
+    rows and strips into the results folder and write its ``meta.json``; return the folder."""
+    import pandas as pd
 
-
-def run_table1(preset: str, envs: list[str], methods: list[str], runs: Path,
-               overrides: list[str] | None = None, workers: int = 2) -> tuple[pd.DataFrame, Path]:
-    """Table 1: every needed stage for every (env, method, training seed) cell."""
-    cfgs = {(e, ""): apply_overrides(make_config(preset, e), overrides or []) for e in envs}
-    seeds = list(cfgs[(envs[0], "")].eval.train_seeds)
-    jobs: list[Job] = []
-    for e in envs:
-        jobs += cell_jobs(e, methods + list(REFERENCE_METHODS), seeds)
     t0 = time.perf_counter()
-    failures = run_jobs(jobs, cfgs, runs, workers, f"table1 ({preset})")
-    df = collect_episodes(jobs, cfgs, runs)
-    meta = {"experiment": "table1", "preset": preset, "envs": envs, "methods": methods,
-            "protocol": protocol_line(cfgs[(envs[0], "")], seeds),
-            "eval": to_dict(cfgs[(envs[0], "")].eval), "plan": to_dict(cfgs[(envs[0], "")].plan),
-            "failures": {" ".join(map(str, k)): v for k, v in failures.items()},
-            "wall_s": round(time.perf_counter() - t0, 1)}
-    out = write_results(f"table1-{preset}", df, runs, meta)
-    return df, out
-
-
-def print_sr_tables(df: pd.DataFrame, keys=("env", "method"), row="method", col="env") -> None:
-    from rich.table import Table
-
-    from reports.aggregate import sr_table, wide
-
-    for label, hard in (("all goals", False), ("hard goals", True)):
-        w = wide(sr_table(df, keys=keys, hard_only=hard), row=row, col=col)
-        t = Table(title=f"SR % ({label}), mean ± std across training seeds")
-        t.add_column(row)
-        for c in w.columns:
-            t.add_column(str(c), justify="right")
-        for r, vals in w.iterrows():
-            t.add_row(str(r), *vals.tolist())
-        console.print(t)
-
-
-def run_experiment(name: str, *, preset: str, envs: list[str] | None, methods: list[str],
-                   runs: Path, overrides: list[str], workers: int) -> Path:
-    """Dispatch ``harness run NAME``; prints its table and the results path. ``envs=None`` means
-    each experiment's own default (Table 3: PushT; the others: all four envs)."""
-    if name == "table1":
-        from envs import ENVS
-
-        envs = envs or list(ENVS)
-        df, out = run_table1(preset, envs, methods, runs, overrides, workers)
-        meta = read_json(out / "meta.json", {})
-        console.print(meta.get("protocol", ""), highlight=False)
-        if len(df):
-            print_sr_tables(df)
-        for k, v in meta.get("failures", {}).items():
-            console.print(f"[red]failed cell[/red] {k}: {v}")
-        console.print(f"results: {out / 'episodes.parquet'} ({meta.get('wall_s')} s)",
-                      highlight=False)
-        return out
-    if name in ("table3", "closeloop"):
-        from sweeps.experiments import run_closeloop, run_table3
-
-        fn = run_table3 if name == "table3" else run_closeloop
-        return fn(preset=preset, envs=envs, runs=runs, overrides=overrides, workers=workers)
-    if name == "probes":
-        from envs import ENVS
-        from probes.run import run_probes
-
-        return run_probes(preset=preset, envs=envs or list(ENVS), runs=runs, overrides=overrides)
-    raise ValueError(name)
+    failures = run_jobs(p.jobs, runs, workers, f"{p.spec.name} ({p.preset})")
+    tag_keys = sorted({o.split("=", 1)[0] for extra in p.spec.tags.values() for o in extra})
+    p.out.mkdir(parents=True, exist_ok=True)
+    frames, cells = [], {}
+    for c in p.cells:
+        entry = {"env": c.env, "method": c.method, "seed": c.seed, "tag": c.tag,
+                 "artifact": str(c.folder.relative_to(runs)), "strip": None,
+                 "config": to_dict(c.cfg)}
+        rows = c.folder / p.spec.rows_file
+        if rows.exists():
+            df = pd.read_parquet(rows)
+            df["cell"], df["tag"] = c.id, c.tag
+            for key in tag_keys:  # the setting each tag varies, as a column (loss_int, h, ...)
+                df[key.split(".", 1)[1]] = _get(c.cfg, key)
+            frames.append(df)
+        strip = c.folder / ("decode.png" if p.spec.stage == "probe" else "strip.png")
+        if strip.exists():
+            entry["strip"] = f"strips/{c.id}.png"
+            (p.out / "strips").mkdir(exist_ok=True)
+            shutil.copyfile(strip, p.out / entry["strip"])
+        cells[c.id] = entry
+    full = pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()
+    write_parquet(full, p.out / p.spec.rows_file)
+    write_json(p.out / "meta.json", {
+        "schema_version": RESULTS_SCHEMA, "experiment": p.spec.name,
+        "description": p.spec.description, "preset": p.preset, "stage": p.spec.stage,
+        "rows": p.spec.rows_file, "envs": p.envs, "methods": p.methods, "seeds": p.seeds,
+        "tags": {t: list(o) for t, o in p.spec.tags.items()}, "overrides": p.overrides,
+        "protocol": _protocol(p), "cells": cells, "failures": failures,
+        "wall_s": round(time.perf_counter() - t0, 1),
+        "created": time.strftime("%Y-%m-%dT%H:%M:%S")})
+    return p.out

@@ -1,28 +1,43 @@
-"""The runs folder: where every artifact lives, content-addressed, with provenance.
+"""The runs folder: where every artifact lives, content-addressed, locked while it is built.
 
 ::
 
     runs/
-      datasets/<env>-<hash>/           manifest.json + Arrow shards
-      models/<env>-<method>-s<seed>-<hash>/  config.json, checkpoints/, metrics.csv, status.json
-      evals/<env>-<method>-s<seed>-<hash>/   episodes.parquet, strip.png, status.json
-      results/<experiment>/            tidy tables (parquet/csv) of an experiment
-      probes/, sweeps/, report/
+      datasets/<env>-<hash>/                     manifest.json + Arrow shards
+      models/<env>-<method>-s<seed>-<hash>/      config.json, checkpoints/, metrics.csv, model.ckpt
+      evals/<env>-<method>-s<seed>-<hash>/       episodes.parquet, strip.png, status.json
+      features/<env>-<method>-s<seed>-<hash>/    features.npz (frozen z and z~ of one model)
+      probes/<env>-<method>-s<seed>-<hash>/      probes.parquet, decode.png, status.json
+      results/<experiment>-<preset>[-<hash>]/    an experiment's tidy rows and meta.json
+      sweeps/, report/
+
+An artifact's folder name hashes exactly the config fields its stage reads plus its inputs'
+keys (:func:`data_key`, :func:`model_key`, :func:`eval_key`, :func:`probe_key`), so a LeWM
+setting never retrains RWM and ``plan.h`` never retrains anything. While a stage builds an
+artifact it holds :func:`artifact_lock` on it.
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import functools
 import json
 import os
 import platform
 import subprocess
+import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from harness.config import Config, stable_hash, to_dict
 
 DEFAULT_RUNS = "runs"
+TRAIN_RUNTIME = ("num_workers", "threads", "val_every")
+"""``train`` fields that do not change the trained weights (left out of model keys)."""
+EVAL_RUNTIME = ("num_envs", "strips", "train_seeds")
+"""``eval`` fields that do not change an evaluation's rows (left out of eval keys)."""
 
 
 def runs_root(runs: str | Path | None = None) -> Path:
@@ -32,65 +47,114 @@ def runs_root(runs: str | Path | None = None) -> Path:
     return root
 
 
+# --- keys: exactly what each artifact depends on --------------------------------------------------
 def data_key(cfg: Config) -> dict:
-    """What determines a dataset (the worker count does not: data are identical)."""
+    """What determines a dataset: the data fields, less the worker count (the data are identical)
+    and the policy parameters that its policy does not read."""
+    from envs import POLICY_FIELDS
+
     d = to_dict(cfg.data)
     d.pop("workers")
+    read = set(POLICY_FIELDS.get((cfg.env, cfg.data.policy), {}).values())
+    for fields in POLICY_FIELDS.values():
+        for f in set(fields.values()) - read:
+            d.pop(f, None)
     return {"env": cfg.env, "data": d, "schema": 1}
 
 
-def dataset_dir(cfg: Config, runs: Path) -> Path:
-    return runs / "datasets" / f"{cfg.env}-{stable_hash(data_key(cfg))}"
-
-
 def model_key(cfg: Config, method: str, seed: int) -> dict:
-    train = to_dict(cfg.train)
-    for k in ("num_workers", "threads", "val_every"):
-        train.pop(k)
-    if not train.get("heldout_frac"):  # fields added later keep old hashes at their defaults
-        train.pop("heldout_frac", None)
-    train["seed"] = seed
-    return {"data": data_key(cfg), "model": to_dict(cfg.model), "train": train, "method": method}
+    """The data key, the ``model`` fields the method reads, its own section, the ``train``
+    fields that change the weights, the seed, and the key of the model it trains on."""
+    from models.methods import method as spec_of
 
-
-def model_dir(cfg: Config, method: str, seed: int, runs: Path) -> Path:
-    return runs / "models" / f"{cfg.env}-{method}-s{seed}-{stable_hash(model_key(cfg, method, seed))}"
-
-
-PLAN_FIELDS = {"rwm": ("h", "horizon"), "lewm": ("cem_samples", "cem_iters", "cem_topk",
-                                                  "cem_horizon", "cem_receding")}
-"""The plan fields each method reads (other methods read none), so that changing CEM settings
-does not invalidate RWM evaluations and vice versa."""
+    spec = spec_of(method)
+    model = {k: v for k, v in to_dict(cfg.model).items() if k not in spec.ignores}
+    train = {k: v for k, v in to_dict(cfg.train).items() if k not in TRAIN_RUNTIME}
+    key = {"data": data_key(cfg), "method": method, "model": model,
+           spec.section: to_dict(getattr(cfg, spec.section)), "train": {**train, "seed": seed}}
+    if spec.trains_on:
+        key["trains_on"] = model_key(cfg, spec.trains_on, seed)
+    return key
 
 
 def eval_key(cfg: Config, method: str, seed: int) -> dict:
-    ev = to_dict(cfg.eval)
-    for k in ("num_envs", "strips", "train_seeds"):
-        ev.pop(k)
-    plan = {k: v for k, v in to_dict(cfg.plan).items() if k in PLAN_FIELDS.get(method, ())}
-    model = model_key(cfg, method, seed) if method not in ("random", "noop") else {
-        "data": data_key(cfg), "method": method, "frame_skip": cfg.model.frame_skip}
-    return {"model": model, "plan": plan, "eval": ev}
+    """The model's key (a reference row: the data key and frame skip), the ``plan`` fields the
+    method reads and the protocol fields."""
+    from models.methods import METHODS, REFERENCES
+
+    if method in REFERENCES:
+        model = {"data": data_key(cfg), "method": method, "frame_skip": cfg.model.frame_skip}
+        fields: tuple[str, ...] = ()
+    else:
+        model, fields = model_key(cfg, method, seed), METHODS[method].plan_fields
+    ev = {k: v for k, v in to_dict(cfg.eval).items() if k not in EVAL_RUNTIME}
+    key = {"model": model, "plan": {k: getattr(cfg.plan, k) for k in fields}, "eval": ev}
+    if cfg.eval.start_split == "heldout":  # the held-out episodes are train.heldout_frac's
+        key["heldout_frac"] = cfg.train.heldout_frac
+    return key
+
+
+def probe_key(cfg: Config, method: str, seed: int) -> dict:
+    from probes.features import FEATURES_VERSION
+
+    return {"model": model_key(cfg, method, seed), "probe": to_dict(cfg.probe),
+            "features_version": FEATURES_VERSION}
+
+
+# --- folders ----------------------------------------------------------------------------------------
+def dataset_dir(cfg: Config, runs: Path) -> Path:
+    return Path(runs) / "datasets" / f"{cfg.env}-{stable_hash(data_key(cfg))}"
+
+
+def _cell(kind: str, cfg: Config, method: str, seed: int, runs: Path, key: dict) -> Path:
+    return Path(runs) / kind / f"{cfg.env}-{method}-s{seed}-{stable_hash(key)}"
+
+
+def model_dir(cfg: Config, method: str, seed: int, runs: Path) -> Path:
+    return _cell("models", cfg, method, seed, runs, model_key(cfg, method, seed))
 
 
 def eval_dir(cfg: Config, method: str, seed: int, runs: Path) -> Path:
-    return runs / "evals" / f"{cfg.env}-{method}-s{seed}-{stable_hash(eval_key(cfg, method, seed))}"
+    return _cell("evals", cfg, method, seed, runs, eval_key(cfg, method, seed))
 
 
-def write_json(path: Path, obj) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    tmp.write_text(json.dumps(obj, indent=2, default=str))
-    os.replace(tmp, path)
+def probe_dir(cfg: Config, method: str, seed: int, runs: Path) -> Path:
+    return _cell("probes", cfg, method, seed, runs, probe_key(cfg, method, seed))
 
 
-def read_json(path: Path, default=None):
-    try:
-        return json.loads(Path(path).read_text())
-    except (FileNotFoundError, json.JSONDecodeError):
-        return default
+def features_path(cfg: Config, method: str, seed: int, runs: Path) -> Path:
+    """The features cache of one model, shared by its probes of every probe config."""
+    return _cell("features", cfg, method, seed, runs, model_key(cfg, method, seed)) \
+        / "features.npz"
 
 
+def suffixed(name: str, extra: dict) -> str:
+    """``name``, plus a short hash of ``extra`` when it is not empty (non-default choices)."""
+    return f"{name}-{stable_hash(extra, 8)}" if extra else name
+
+
+# --- locking ----------------------------------------------------------------------------------------
+@contextlib.contextmanager
+def artifact_lock(folder: Path, on_wait: Callable[[str], None] | None = None):
+    """Hold an exclusive lock on the artifact ``folder`` (a ``.<name>.lock`` file beside it),
+    so that two processes never build one artifact at once. If another process holds it, say so
+    through ``on_wait`` (default: stderr) and wait. Re-check completion after acquiring it."""
+    folder = Path(folder)
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    with open(folder.with_name(f".{folder.name}.lock"), "a") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            msg = f"waiting for {folder} (another process is building it)"
+            (on_wait or (lambda m: print(m, file=sys.stderr, flush=True)))(msg)
+            fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+# --- provenance -------------------------------------------------------------------------------------
 @functools.lru_cache(maxsize=1)
 def git_commit() -> str:
     try:
@@ -111,7 +175,7 @@ def package_versions() -> dict[str, str]:
 
     out = {"python": platform.python_version()}
     for pkg in ("torch", "lightning", "numpy", "gymnasium", "mujoco", "dm-control", "ogbench",
-                "pymunk", "optuna"):
+                "pymunk", "optuna", "pydantic"):
         try:
             out[pkg] = version(pkg)
         except PackageNotFoundError:
@@ -119,24 +183,14 @@ def package_versions() -> dict[str, str]:
     return out
 
 
-def device_name() -> str:
-    try:
-        import torch
-
-        if torch.cuda.is_available():
-            return torch.cuda.get_device_name(0)
-    except ImportError:
-        pass
-    return f"cpu ({platform.processor() or platform.machine()}, {os.cpu_count()} cores)"
-
-
-def provenance(cfg_hash: str) -> dict[str, str]:
+def provenance(cfg_hash: str, device: str) -> dict[str, str]:
+    """The provenance columns of a result row; ``device`` is the device that ran the stage."""
     v = package_versions()
     return {
         "config_hash": cfg_hash,
         "git_commit": git_commit(),
         "torch_version": v.get("torch", ""),
         "packages": json.dumps(v, sort_keys=True),
-        "device": device_name(),
+        "device": device,
         "date": time.strftime("%Y-%m-%dT%H:%M:%S"),
     }

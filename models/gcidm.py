@@ -5,7 +5,7 @@
 ``e`` are the embeddings of a trained LeWM model (``LeWMModule.encode_emb``: encoder + projector,
 eval mode), frozen: GC-IDM learns only the MLP (the GC-IDM paper amortises planning on a fixed
 world-model latent space). Training pairs come from the batch's segment e_t .. e_u (L model steps,
-L = max(model.segment, model.gcidm_max_horizon), set by ``models.train.train``): per sample,
+L = ``gcidm.gcidm_max_horizon``, the config's ``segment``): per sample,
 ``L`` pairs are drawn with the horizon j uniform in 1..L and the start i uniform in 0..L-j, and
 the target is the standardised action block a_i. Embeddings are computed on the fly (no cache on
 disk); the encoder runs without gradients.
@@ -27,7 +27,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from harness.config import PlanConfig
+from envs.config import parse
+from models.config import GCIDMConfig, PlanConfig
 from models.lit import R2, WorldModelModule
 
 
@@ -56,11 +57,12 @@ class GCIDMModule(WorldModelModule):
 
     method = "gcidm"
 
-    def __init__(self, model: dict, train: dict, *, resolution: int, action_dim: int,
-                 total_steps: int, lewm_hparams: dict):
+    def __init__(self, model: dict, gcidm: dict, train: dict, *, resolution: int,
+                 action_dim: int, total_steps: int, lewm_hparams: dict):
         super().__init__(model, train, resolution=resolution, action_dim=action_dim,
                          total_steps=total_steps)
-        self.save_hyperparameters()  # adds lewm_hparams to the base's hyperparameters
+        self.cfg = c = parse(GCIDMConfig, gcidm, "gcidm")
+        self.segment = c.segment
         from models.lewm import LeWMModule
 
         self.lewm = LeWMModule(**dict(lewm_hparams))
@@ -68,9 +70,8 @@ class GCIDMModule(WorldModelModule):
         self.lewm.eval()
         # the base built an encoder of its own; GC-IDM has none but the frozen LeWM's
         self.encoder = self.lewm.encoder
-        m = self.mcfg
-        self.max_horizon = max(1, m.gcidm_max_horizon)
-        self.idm = GoalIDM(self.lewm.mcfg.latent_dim, self.block, m.gcidm_hidden)
+        self.max_horizon = c.gcidm_max_horizon
+        self.idm = GoalIDM(self.lewm.mcfg.latent_dim, self.block, c.gcidm_hidden)
         self._r2 = R2()
 
     def train(self, mode: bool = True):
@@ -130,20 +131,23 @@ class GCIDMModule(WorldModelModule):
         self.log("val/r2_act", self._r2.compute())
 
 
-def build_gcidm(kwargs: dict, dm, lewm_run_dir) -> GCIDMModule:
-    """The GC-IDM module to train (``models.train.train``'s ``build`` hook): the finished LeWM run
-    of ``lewm_run_dir`` loaded, frozen and copied inside. ``dm`` (the DataModule) is unused: the
-    action statistics are set by ``train`` and are those of the same dataset as LeWM's."""
-    from models.train import load_module
+    @classmethod
+    def for_training(cls, kwargs: dict, trains_on: str | None = None) -> GCIDMModule:
+        """The GC-IDM module to train: the finished LeWM run ``trains_on`` loaded, frozen and
+        copied inside (the action statistics, set by ``train``, are those of the same dataset
+        as LeWM's)."""
+        from models.train import load_module
 
-    lewm = load_module(lewm_run_dir)
-    if getattr(lewm, "method", None) != "lewm":
-        raise ValueError(f"{lewm_run_dir} is not a LeWM run")
-    module = GCIDMModule(**kwargs, lewm_hparams=dict(lewm.hparams))
-    module.lewm.load_state_dict(lewm.state_dict())
-    module.lewm.requires_grad_(False)
-    module.lewm.eval()
-    return module
+        if trains_on is None:
+            raise ValueError("GC-IDM trains on a finished LeWM run; none given")
+        lewm = load_module(trains_on)
+        if getattr(lewm, "method", None) != "lewm":
+            raise ValueError(f"{trains_on} is not a LeWM run")
+        module = cls(**kwargs, lewm_hparams=dict(lewm.hparams))
+        module.lewm.load_state_dict(lewm.state_dict())
+        module.lewm.requires_grad_(False)
+        module.lewm.eval()
+        return module
 
 
 class GCIDMPlanner:
@@ -151,13 +155,11 @@ class GCIDMPlanner:
 
     name = "gcidm"
 
-    def __init__(self, module: GCIDMModule, plan_cfg: PlanConfig | None = None,
-                 device: str | torch.device | None = None):
+    def __init__(self, module: GCIDMModule, device: str | torch.device | None = None):
         if device is None:
             device = next(module.parameters()).device
         self.device = torch.device(device)
         self.module = module.to(self.device).eval()
-        self.cfg = plan_cfg
         self.frame_skip, self.history = module.mcfg.frame_skip, 1
 
     def remaining(self, steps_to_goal: np.ndarray) -> np.ndarray:
@@ -178,8 +180,9 @@ class GCIDMPlanner:
                        ctx.action_high).astype(np.float32)
 
 
-def gcidm_planner(module: GCIDMModule, plan_cfg: PlanConfig | None = None,
+def gcidm_planner(module: GCIDMModule, plan: PlanConfig | None = None, *, seed: int = 0,
                   device: str | torch.device | None = None) -> GCIDMPlanner:
-    """The GC-IDM planner of a trained module (``plan_cfg`` has no GC-IDM knobs; accepted for a
-    uniform signature)."""
-    return GCIDMPlanner(module, plan_cfg, device=device)
+    """The GC-IDM planner of a trained module (the uniform planner signature of
+    ``models.methods``: GC-IDM reads no plan field and is deterministic, so ``plan`` and ``seed``
+    are not used)."""
+    return GCIDMPlanner(module, device=device)

@@ -45,7 +45,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from harness.config import PlanConfig
+from envs.config import parse
+from models.config import LeWMConfig, PlanConfig
 from models.encoders import Encoder
 from models.lit import R2, WorldModelModule
 
@@ -169,20 +170,22 @@ class LeWMModule(WorldModelModule):
 
     method = "lewm"
 
-    def __init__(self, model: dict, train: dict, *, resolution: int, action_dim: int,
-                 total_steps: int):
+    def __init__(self, model: dict, lewm: dict, train: dict, *, resolution: int,
+                 action_dim: int, total_steps: int):
         super().__init__(model, train, resolution=resolution, action_dim=action_dim,
                          total_steps=total_steps)
+        self.cfg = c = parse(LeWMConfig, lewm, "lewm")
+        self.segment = c.segment
         m = self.mcfg
         d = m.latent_dim
         # no latent normalisation in the backbone: the BatchNorm projector + SIGReg replace it
         self.encoder = Encoder(m.encoder, resolution, d, m.cnn_width, "none")
-        self.projector = bn_mlp(d, m.proj_hidden, d)
+        self.projector = bn_mlp(d, c.proj_hidden, d)
         self.action_encoder = nn.Sequential(nn.Linear(self.block, 4 * d), nn.SiLU(),
                                             nn.Linear(4 * d, d))
-        self.predictor = Predictor(d, m.history, m.pred_layers, m.pred_heads, m.pred_dim_head,
-                                   m.pred_mlp, m.pred_dropout)
-        self.pred_proj = bn_mlp(d, m.proj_hidden, d)
+        self.predictor = Predictor(d, m.history, c.pred_layers, c.pred_heads, c.pred_dim_head,
+                                   c.pred_mlp, c.pred_dropout)
+        self.pred_proj = bn_mlp(d, c.proj_hidden, d)
         self._r2 = R2()
 
     # --- embeddings and prediction ----------------------------------------------------------
@@ -253,13 +256,13 @@ class LeWMModule(WorldModelModule):
         return win(seg[:, :-1]), win(actions), win(seg[:, 1:])
 
     def losses(self, batch, generator: torch.Generator | None = None) -> dict:
-        m = self.mcfg
+        c = self.cfg
         emb = self.encode(batch["frames"])  # (B, F, D), F = k-1 + L + 1
         inp, act, tgt = self._windows(emb, batch["actions"])
         pred = self.predict(inp, self.action_encoder(act.float()))  # (B*W, w, D)
         pred_mse = F.mse_loss(pred.float(), tgt.float())
-        reg = sigreg(emb.transpose(0, 1), m.sigreg_dirs, generator)  # per frame index
-        total = pred_mse + m.sigreg_weight * reg
+        reg = sigreg(emb.transpose(0, 1), c.sigreg_dirs, generator)  # per frame index
+        total = pred_mse + c.sigreg_weight * reg
         return {"total": total, "pred_mse": pred_mse, "sigreg": reg, "emb": emb, "pred": pred,
                 "target": tgt}
 
@@ -342,7 +345,7 @@ class CEMPlanner:
         return np.clip(acts, ctx.action_low, ctx.action_high).astype(np.float32)
 
 
-def cem_planner(module: LeWMModule, plan_cfg: PlanConfig, seed: int = 0,
+def cem_planner(module: LeWMModule, plan_cfg: PlanConfig, *, seed: int = 0,
                 device: str | torch.device | None = None) -> CEMPlanner:
     """The CEM planner of a trained LeWM module (``seed`` seeds the candidate noise)."""
     return CEMPlanner(module, plan_cfg, seed=seed, device=device)

@@ -8,7 +8,8 @@ import math
 import lightning as L
 import torch
 
-from harness.config import ModelConfig, TrainConfig
+from envs.config import parse
+from models.config import ModelConfig, RWMConfig, TrainConfig
 from models.encoders import Encoder
 from models.rwm import IDM, rwm_losses
 
@@ -38,15 +39,23 @@ class R2:
 
 
 class WorldModelModule(L.LightningModule):
-    """Common parts: the encoder, action statistics, AdamW + linear warmup + cosine."""
+    """Common parts: the encoder, action statistics, AdamW + linear warmup + cosine.
+
+    A subclass takes its own config section as a keyword argument named after it (``rwm``,
+    ``lewm``, ...). The sections are saved as plain dicts in the checkpoint's hyperparameters and
+    validated with ``models.config`` when it is loaded, so a checkpoint is self-contained.
+    """
+
+    method = ""
+    segment: int
+    """Model steps of a training sample (the probes use it for the constructed points)."""
 
     def __init__(self, model: dict, train: dict, *, resolution: int, action_dim: int,
                  total_steps: int):
         super().__init__()
-        self.save_hyperparameters()
-        self.mcfg = ModelConfig(**model)
-        self.tcfg = TrainConfig(**{k: tuple(v) if isinstance(v, list) else v
-                                   for k, v in train.items()})
+        self.save_hyperparameters()  # the arguments of the subclass's __init__ too
+        self.mcfg = parse(ModelConfig, model, "model")
+        self.tcfg = parse(TrainConfig, train, "train")
         self.resolution, self.action_dim, self.total_steps = resolution, action_dim, total_steps
         self.block = self.mcfg.frame_skip * action_dim
         self.encoder = Encoder(self.mcfg.encoder, resolution, self.mcfg.latent_dim,
@@ -89,27 +98,35 @@ class WorldModelModule(L.LightningModule):
         if not torch.isfinite(loss):
             raise FloatingPointError(f"non-finite training loss at step {self.global_step}")
 
+    @classmethod
+    def for_training(cls, kwargs: dict, trains_on: str | None = None):
+        """The module to train from its constructor arguments (``trains_on``: the run folder
+        of the model this method trains on, see ``models.methods.Method.trains_on``)."""
+        return cls(**kwargs)
+
 
 class RWMModule(WorldModelModule):
     """Encoder + IDM trained with L_int, L_enc and L_consist (switchable)."""
 
     method = "rwm"
 
-    def __init__(self, model: dict, train: dict, *, resolution: int, action_dim: int,
+    def __init__(self, model: dict, rwm: dict, train: dict, *, resolution: int, action_dim: int,
                  total_steps: int):
         super().__init__(model, train, resolution=resolution, action_dim=action_dim,
                          total_steps=total_steps)
+        self.cfg = parse(RWMConfig, rwm, "rwm")
+        self.segment = self.cfg.segment
         m = self.mcfg
-        self.idm = IDM(m.latent_dim, m.history, self.block, m.idm_hidden)
+        self.idm = IDM(m.latent_dim, m.history, self.block, self.cfg.idm_hidden)
         self._r2_enc, self._r2_int = R2(), R2()
 
     def losses(self, batch):
-        m = self.mcfg
+        c = self.cfg
         z = self.encode(batch["frames"])  # (B, k-1+L+1, D)
-        return rwm_losses(z, batch["actions"], self.idm, history=m.history,
-                          use_int=m.loss_int, use_enc=m.loss_enc, use_consist=m.loss_consist,
-                          lambda_enc=m.lambda_enc, lambda_consist=m.lambda_consist,
-                          consist_stopgrad=m.consist_stopgrad)
+        return rwm_losses(z, batch["actions"], self.idm, history=self.mcfg.history,
+                          use_int=c.loss_int, use_enc=c.loss_enc, use_consist=c.loss_consist,
+                          lambda_enc=c.lambda_enc, lambda_consist=c.lambda_consist,
+                          consist_stopgrad=c.consist_stopgrad)
 
     def training_step(self, batch, batch_idx):
         out = self.losses(batch)

@@ -125,8 +125,19 @@ class PathPlanner:
         return np.clip(out[:, :m], ctx.action_low, ctx.action_high)
 
 
-def rwm_planner(module, *, h: int, horizon: int = 0, device: str = "cpu") -> PathPlanner:
-    """The PathPlanner of a trained RWM module."""
+def reference_planner(name: str, *, frame_skip: int, seed: int = 0):
+    """A reference row's planner (``models.methods.REFERENCES``); ``seed`` is the eval seed."""
+    if name == "random":
+        return RandomPlanner(seed=seed, frame_skip=frame_skip)
+    if name == "noop":
+        return NoopPlanner(frame_skip=frame_skip)
+    raise ValueError(f"unknown reference {name!r}; choose from random, noop")
+
+
+def rwm_planner(module, plan, *, seed: int = 0, device: str | torch.device = "cpu"
+                ) -> PathPlanner:
+    """The PathPlanner of a trained RWM module with ``plan.h`` and ``plan.horizon`` (the
+    planner is deterministic: ``seed`` is not used)."""
     module = module.to(device).eval()
 
     def encode(pixels, _states):
@@ -137,5 +148,5 @@ def rwm_planner(module, *, h: int, horizon: int = 0, device: str = "cpu") -> Pat
         return module.unstandardise_blocks(blocks).cpu().numpy()
 
     m = module.mcfg
-    return PathPlanner(encode, decode, frame_skip=m.frame_skip, history=m.history, h=h,
-                       horizon=horizon)
+    return PathPlanner(encode, decode, frame_skip=m.frame_skip, history=m.history, h=plan.h,
+                       horizon=plan.horizon)

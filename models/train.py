@@ -1,10 +1,14 @@
 """Training of any method with Lightning: resumable, seeded, NaN-safe.
 
-A run folder holds ``config.json`` (the resolved config), ``checkpoints/last.ckpt`` (written
-every ``val_every`` steps and on interruption), ``metrics.csv`` (Lightning's CSV logger),
-``status.json`` (running / done / failed) and, when done, ``model.ckpt`` and ``summary.json``.
+A run folder holds ``config.json`` (the method, seed, the config sections the module is built
+from, the dataset and its hash), ``checkpoints/last.ckpt`` (written every ``val_every`` steps and
+on interruption), ``metrics.csv`` (Lightning's CSV logger), ``status.json`` (running / done /
+failed) and, when done, ``model.ckpt`` and ``summary.json`` (with the device that trained it).
 Running the same command again resumes from the newest checkpoint; a done run is not retrained;
 a failed (diverged) run is reported again rather than silently retried.
+
+The checkpoint is self-contained: its hyperparameters are the module's config sections as plain
+dicts, validated by ``models.config`` when ``load_module`` rebuilds it.
 """
 
 from __future__ import annotations
@@ -19,40 +23,46 @@ from pathlib import Path
 
 import torch
 
-from harness.config import Config, to_dict
-from harness.runs import read_json, write_json
+from envs.config import Section
+from envs.files import read_json, write_json
+from models.config import ModelConfig, TrainConfig
+from models.methods import method as method_spec
+from models.methods import module_class
 
 
 class TrainingFailed(RuntimeError):
     """A run that diverged or crashed; the message says why and where it is recorded."""
 
 
-def module_class(method: str):
-    if method == "rwm":
-        from models.lit import RWMModule
-
-        return RWMModule
-    if method == "lewm":
-        from models.lewm import LeWMModule
-
-        return LeWMModule
-    if method == "gcidm":
-        from models.gcidm import GCIDMModule
-
-        return GCIDMModule
-    raise ValueError(f"unknown method {method!r}; choose from rwm, lewm, gcidm")
-
-
-def load_module(run_dir: str | Path, map_location: str = "cpu"):
-    """The trained module of a finished run folder, in eval mode."""
+def load_module(run_dir: str | Path, device: str | torch.device = "cpu"):
+    """The trained module of a finished run folder, in eval mode, on ``device``."""
     run_dir = Path(run_dir)
     info = read_json(run_dir / "config.json")
     if info is None or not (run_dir / "model.ckpt").exists():
         raise FileNotFoundError(f"{run_dir}: no finished model")
     cls = module_class(info["method"])
-    mod = cls.load_from_checkpoint(run_dir / "model.ckpt", map_location=map_location,
+    mod = cls.load_from_checkpoint(run_dir / "model.ckpt", map_location=torch.device(device),
                                    weights_only=False)
     return mod.eval()
+
+
+def device_label(device: str | torch.device) -> str:
+    """A device as provenance: ``cuda:0 (NVIDIA H100 ...)`` or ``cpu (x86_64, 2 cores)``."""
+    import os
+    import platform
+
+    device = torch.device(device)
+    if device.type == "cuda":
+        return f"{device} ({torch.cuda.get_device_name(device)})"
+    return f"cpu ({platform.processor() or platform.machine()}, {os.cpu_count()} cores)"
+
+
+def run_device(run_dir: str | Path) -> torch.device:
+    """The device a finished run trained on when this machine has it, else the CPU."""
+    trained = str(read_json(Path(run_dir) / "summary.json", {}).get("device_type", "cpu"))
+    if trained == "cuda" and torch.cuda.is_available():
+        return torch.device("cuda")
+    return torch.device("cpu")
 
 
 def read_metrics(run_dir: Path) -> dict[str, float]:
@@ -77,12 +87,13 @@ def _newest_checkpoint(ckdir: Path) -> Path | None:
     return max(cands, key=lambda p: p.stat().st_mtime) if cands else None
 
 
-def train(cfg: Config, method: str, seed: int, ds, out: Path, *, extra: dict | None = None,
-          build=None) -> Path:
+def train(method: str, ds, out: Path, *, model: ModelConfig, section: Section,
+          train: TrainConfig, seed: int, trains_on: str | Path | None = None) -> Path:
     """Train ``method`` on dataset ``ds`` into run folder ``out``; return ``out``.
 
-    ``build(module_kwargs, datamodule)`` may construct the module (baselines that need another
-    model, e.g. GC-IDM on frozen LeWM embeddings); by default ``module_class(method)`` is used.
+    ``section`` is the method's own config section (``models.methods.Method.section``);
+    ``trains_on`` the finished run folder of the model it trains on, if it has one (GC-IDM on
+    the frozen LeWM).
     """
     import lightning as L
     from lightning.pytorch.callbacks import ModelCheckpoint, OnExceptionCheckpoint
@@ -90,31 +101,33 @@ def train(cfg: Config, method: str, seed: int, ds, out: Path, *, extra: dict | N
 
     from models.data import SegmentDataModule
 
+    spec = method_spec(method)
     out = Path(out)
     status = read_json(out / "status.json", {})
     if status.get("state") == "done" and (out / "model.ckpt").exists():
         return out
     if status.get("state") == "failed":
-        raise TrainingFailed(f"{method} on {cfg.env} (seed {seed}) failed before: "
+        raise TrainingFailed(f"{method} on {ds.env} (seed {seed}) failed before: "
                              f"{status.get('error')}; see {out} (delete it to retry)")
     out.mkdir(parents=True, exist_ok=True)
-    write_json(out / "config.json", {"method": method, "seed": seed, "config": to_dict(cfg),
+    sections = {"model": model.model_dump(mode="json"),
+                spec.section: section.model_dump(mode="json"),
+                "train": train.model_dump(mode="json")}
+    write_json(out / "config.json", {"method": method, "seed": seed, **sections,
                                      "dataset": str(ds.root), "dataset_hash": ds.content_hash,
-                                     **(extra or {})})
-    if cfg.train.threads > 0:
-        torch.set_num_threads(cfg.train.threads)
+                                     "trains_on": str(trains_on) if trains_on else None})
+    if train.threads > 0:
+        torch.set_num_threads(train.threads)
     L.seed_everything(seed, workers=True, verbose=False)
-    m, t = cfg.model, cfg.train
-    history = m.history
-    segment = m.segment if method != "gcidm" else max(m.segment, m.gcidm_max_horizon)
-    dm = SegmentDataModule(ds, frame_skip=m.frame_skip, segment=segment, history=history,
-                           batch_size=t.batch_size, val_frac=t.val_frac, seed=seed,
-                           num_workers=t.num_workers, heldout_frac=t.heldout_frac)
+    m, t = model, train
+    dm = SegmentDataModule(ds, frame_skip=m.frame_skip, segment=section.segment,
+                           history=m.history, batch_size=t.batch_size, val_frac=t.val_frac,
+                           seed=seed, num_workers=t.num_workers, heldout_frac=t.heldout_frac)
     steps_per_epoch = max(1, len(dm.train_set) // min(t.batch_size, len(dm.train_set)))
     total = t.epochs * steps_per_epoch if t.epochs > 0 else t.max_steps
-    kwargs = dict(model=to_dict(m), train=to_dict(t), resolution=ds.resolution,
-                  action_dim=ds.action_dim, total_steps=total)
-    module = build(kwargs, dm) if build else module_class(method)(**kwargs)
+    kwargs = dict(**sections, resolution=ds.resolution, action_dim=ds.action_dim,
+                  total_steps=total)
+    module = module_class(method).for_training(kwargs, trains_on)
     module.set_action_stats(dm.mean, dm.std)
     ckdir = out / "checkpoints"
     ckpt = ModelCheckpoint(dirpath=ckdir, filename="step{step}", save_last=True, save_top_k=0,
@@ -141,7 +154,7 @@ def train(cfg: Config, method: str, seed: int, ds, out: Path, *, extra: dict | N
         raise
     except FloatingPointError as e:
         write_json(out / "status.json", {"state": "failed", "error": str(e)})
-        raise TrainingFailed(f"{method} on {cfg.env} (seed {seed}) diverged: {e}; "
+        raise TrainingFailed(f"{method} on {ds.env} (seed {seed}) diverged: {e}; "
                              f"recorded as failed in {out}") from None
     if trainer.interrupted:
         raise KeyboardInterrupt
@@ -152,14 +165,16 @@ def train(cfg: Config, method: str, seed: int, ds, out: Path, *, extra: dict | N
     metrics = {k: float(v) for k, v in metrics.items() if k.startswith("val/")}
     if any(not math.isfinite(v) for k, v in metrics.items() if "r2" not in k):
         write_json(out / "status.json", {"state": "failed", "error": "non-finite validation"})
-        raise TrainingFailed(f"{method} on {cfg.env}: non-finite validation metrics {metrics}")
+        raise TrainingFailed(f"{method} on {ds.env}: non-finite validation metrics {metrics}")
     final = ckdir / "last.ckpt"
     if not final.exists():
         trainer.save_checkpoint(final)
     tmp = out / "model.ckpt.tmp"
     shutil.copyfile(final, tmp)
     os.replace(tmp, out / "model.ckpt")
-    write_json(out / "summary.json", {"method": method, "env": cfg.env, "seed": seed,
+    device = trainer.strategy.root_device
+    write_json(out / "summary.json", {"method": method, "env": ds.env, "seed": seed,
+                                      "device_type": device.type, "device": device_label(device),
                                       "steps": int(trainer.global_step), "wall_s": round(wall, 1),
                                       "train_samples": len(dm.train_set),
                                       "val_samples": len(dm.val_set), **metrics})

@@ -211,45 +211,47 @@ def encoder_fn(module):
     return enc
 
 
-def encode_rows(module, ds, rows: np.ndarray, *, batch: int = ENCODE_BATCH, label: str = "encode",
-                device: str | None = None) -> np.ndarray:
-    """(len(rows), D) float32 encodings of the frames at ``rows`` (eval mode, no grad)."""
+def encode_rows(module, ds, rows: np.ndarray, *, batch: int = ENCODE_BATCH, device=None,
+                progress=None) -> np.ndarray:
+    """(len(rows), D) float32 encodings of the frames at ``rows`` (eval mode, no grad), on
+    ``device`` (default: the module's); ``progress(done, total)`` after each batch."""
     import torch
 
-    from harness.progress import Bar
-
     if device is None:
-        device = "cuda" if torch.cuda.is_available() else "cpu"
+        device = next(module.parameters()).device
     module = module.to(device).eval()
     enc = encoder_fn(module)
     out: list[np.ndarray] = []
     n = len(rows)
-    with torch.no_grad(), Bar(label, n) as bar:
+    with torch.no_grad():
         for i in range(0, n, batch):
             frames = torch.from_numpy(ds.pixels(rows[i: i + batch])).to(device)
             out.append(enc(frames).float().cpu().numpy())
-            bar.update(min(i + batch, n), info="frames")
+            if progress:
+                progress(min(i + batch, n), n)
     return np.concatenate(out).astype(np.float32) if out else np.zeros((0, 0), np.float32)
 
 
 def extract(module, ds, *, frame_skip: int, segment: int, all_rows: bool | None = None,
-            label: str = "encode") -> Features:
+            device=None, progress=None) -> Features:
     """Encode the dataset with a frozen module and construct the segments' interior points."""
     if all_rows is None:
         all_rows = len(ds) <= ALL_ROWS_MAX
     index = build_index(ds.ep_first, ds.ep_last, frame_skip, segment, all_rows)
-    z = encode_rows(module, ds, index.rows, label=label)
+    z = encode_rows(module, ds, index.rows, device=device, progress=progress)
     return Features(index, z, constructed_points(z, index))
 
 
 # --- the cache ----------------------------------------------------------------------------------
 def save(path: Path, feats: Features, meta: dict) -> None:
     """features.npz (atomic) with a features.json beside it."""
-    from harness.runs import write_json
+    import os
+
+    from envs.files import write_json
 
     path.parent.mkdir(parents=True, exist_ok=True)
     ix = feats.index
-    tmp = path.with_name(path.name + ".tmp.npz")
+    tmp = path.with_name(f"{path.stem}.tmp{os.getpid()}.npz")
     np.savez(tmp, z=feats.z, ztilde=feats.ztilde, rows=ix.rows, fidx=ix.fidx, pairs=ix.pairs,
              segments=ix.segments, frame_skip=ix.frame_skip, segment=ix.segment,
              meta=json.dumps(meta, sort_keys=True, default=str))
@@ -262,13 +264,3 @@ def load(path: Path) -> Features:
         ix = ProbeIndex(f["rows"], f["fidx"], f["pairs"], f["segments"], int(f["frame_skip"]),
                         int(f["segment"]))
         return Features(ix, f["z"], f["ztilde"])
-
-
-def find_cached(root: Path, pattern: str, key_hash: str) -> Path | None:
-    """A features.npz under ``root/pattern`` whose features.json has ``key_hash``."""
-    from harness.runs import read_json
-
-    for p in sorted(root.glob(f"{pattern}/features.npz")):
-        if read_json(p.with_suffix(".json"), {}).get("features_hash") == key_hash:
-            return p
-    return None

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from harness.config import ProbeConfig
+from probes.config import ProbeConfig
 
 
 def _stats(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

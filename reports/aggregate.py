@@ -24,16 +24,24 @@ def per_checkpoint(df: pd.DataFrame, keys=("env", "method"), value: str = "succe
     return per_seed.groupby(keys + ["train_seed"]).mean().rename("sr").reset_index()
 
 
-def _mean_std(x: pd.Series) -> pd.Series:
-    return pd.Series({"mean": x.mean(), "std": x.std(ddof=1) if len(x) > 1 else np.nan,
-                      "n_seeds": len(x)})
+def mean_std(x) -> tuple[float, float, int]:
+    """Mean and sample std (NaN for a single value) of the non-missing values, and their
+    count; (NaN, NaN, 0) when there are none."""
+    x = pd.Series(x, dtype=float).dropna()
+    if not len(x):
+        return np.nan, np.nan, 0
+    return float(x.mean()), float(x.std(ddof=1)) if len(x) > 1 else np.nan, len(x)
+
+
+def _mean_std_row(x: pd.Series) -> pd.Series:
+    return pd.Series(dict(zip(("mean", "std", "n_seeds"), mean_std(x))))
 
 
 def sr_table(df: pd.DataFrame, keys=("env", "method"), hard_only: bool = False,
              macro_over: str = "env") -> pd.DataFrame:
     """Long table: keys..., mean, std, n_seeds (SR in %), with macro rows (env = 'macro')."""
     ck = per_checkpoint(df, keys, hard_only=hard_only)
-    out = ck.groupby(list(keys)).sr.apply(_mean_std).unstack().reset_index()
+    out = ck.groupby(list(keys)).sr.apply(_mean_std_row).unstack().reset_index()
     others = [k for k in keys if k != macro_over]
     if macro_over in keys and len(ck):
         # macro per training seed, only over seeds that have every env
@@ -41,7 +49,7 @@ def sr_table(df: pd.DataFrame, keys=("env", "method"), hard_only: bool = False,
         grp = ck.groupby(others + ["train_seed"]).sr
         macro = grp.mean()[grp.count() == n_env].rename("sr").reset_index()
         if len(macro):
-            m = macro.groupby(others).sr.apply(_mean_std).unstack().reset_index()
+            m = macro.groupby(others).sr.apply(_mean_std_row).unstack().reset_index()
             m[macro_over] = "macro"
             out = pd.concat([out, m], ignore_index=True)
     return out

@@ -1,8 +1,9 @@
 """Figure builders (matplotlib, Agg, no pyplot state): result rows in, a PNG path out.
 
 Each function writes one PNG under ``out`` and returns its path, or returns ``None`` when its
-input is missing or empty (the report then says so). Strip copiers copy PNGs that other stages
-drew (probe decodes, evaluation episodes) next to the report.
+input is missing or empty (the report then says so). Strip copiers copy the PNGs that other
+stages drew (probe decodes, evaluation episodes), found through the results folder's
+``meta.json``, next to the report.
 """
 
 from __future__ import annotations
@@ -19,7 +20,8 @@ import pandas as pd  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
 from reports import published as pub  # noqa: E402
-from reports.aggregate import per_checkpoint, sr_table  # noqa: E402
+from reports.aggregate import mean_std, per_checkpoint, sr_table  # noqa: E402
+from reports.results import ResultSet  # noqa: E402
 from reports.tables import (  # noqa: E402
     LEARNED,
     PROBE_EVAL_LABEL,
@@ -27,6 +29,7 @@ from reports.tables import (  # noqa: E402
     env_label,
     envs_in,
     method_label,
+    tag_order,
 )
 
 COLORS = {"rwm": "#2b6cb0", "lewm": "#dd6b20", "gcidm": "#38a169", "random": "#a0aec0",
@@ -74,10 +77,7 @@ def _grouped_bars(ax, groups: list[str], series: list[tuple[str, str, list, list
 
 
 def _mean_std(x: pd.Series) -> tuple[float, float]:
-    x = x.dropna().astype(float)
-    if not len(x):
-        return np.nan, np.nan
-    return float(x.mean()), float(x.std(ddof=1)) if len(x) > 1 else np.nan
+    return mean_std(x)[:2]
 
 
 def _probe_val(probes: pd.DataFrame | None) -> pd.DataFrame | None:
@@ -242,8 +242,7 @@ def table3_figure(df: pd.DataFrame | None, out: Path,
         return None
     d = df[df["env"] == "pusht"] if "pusht" in set(df["env"]) else df
     ck = per_checkpoint(d, keys=("tag",))
-    tags = [t for t in pub.LOSS_SETS if t in set(ck["tag"])] + sorted(
-        set(ck["tag"]) - set(pub.LOSS_SETS))
+    tags = tag_order(pd.unique(ck["tag"]))
     ms = [_mean_std(ck[ck["tag"] == t]["sr"]) for t in tags]
     fig = Figure(figsize=(6.4, 3.6))
     ax = fig.subplots()
@@ -269,42 +268,29 @@ def copy_png(src: Path, dst: Path) -> Path | None:
     return dst
 
 
-def decode_strip(probes_dir: Path, env: str, method: str, out: Path) -> Path | None:
-    """The probe's physical-state decode strip of (env, method), copied under ``out``."""
-    return copy_png(Path(probes_dir) / f"decode-{env}-{method}.png",
-                    out / f"decode-{env}-{method}.png")
-
-
-def decode_strips(probes_dir: Path, out: Path) -> list[tuple[str, str, Path]]:
-    """Every decode strip in a probes result folder: (env, method, copied path)."""
+def decode_strips(rs: ResultSet, out: Path) -> list[tuple[str, str, Path]]:
+    """The decoding strip of every cell of a probes result set that has one, copied under
+    ``out``: (env, method, copied path), envs in table order, LeWM first."""
     found = []
-    for p in sorted(Path(probes_dir).glob("decode-*-*.png")):
-        env, method = p.stem[len("decode-"):].rsplit("-", 1)
-        dst = decode_strip(probes_dir, env, method, out)
+    for cell, c in rs.cells.items():
+        src = rs.strip_of(cell)
+        dst = copy_png(src, out / f"decode-{cell}.png") if src else None
         if dst is not None:
-            found.append((env, method, dst))
+            found.append((c["env"], c["method"], dst))
     order = {e: i for i, e in enumerate(envs_in(pd.DataFrame({"env": [f[0] for f in found]})))}
     return sorted(found, key=lambda f: (order.get(f[0], 99), f[1] != "lewm", f[1]))
 
 
-def episode_strip(runs: Path, env: str, method: str, seed: int, config_hash: str,
-                  out: Path, prefix: str = "strip") -> Path | None:
-    """The evaluation strip of one cell (``evals/<env>-<method>-s<seed>-<hash>/strip.png``)."""
-    src = Path(runs) / "evals" / f"{env}-{method}-s{seed}-{config_hash}" / "strip.png"
-    return copy_png(src, out / f"{prefix}-{env}-{method}-s{seed}.png")
-
-
-def episode_strips(runs: Path, df: pd.DataFrame | None, out: Path, prefix: str = "strip",
+def episode_strips(rs: ResultSet, out: Path, prefix: str = "strip",
                    by: str | None = None) -> list[dict]:
-    """One strip per (env, method[, by]) of a results table, from its first training seed that
-    has one: dicts with env, method, seed, key (the ``by`` value or None) and path.
-
-    The strip is found by the cell's config hash, so it always belongs to the rows shown.
-    """
-    if df is None or not len(df) or "config_hash" not in df:
+    """One strip per (env, method[, by]) of a result set, from its first training seed that
+    has one: dicts with env, method, seed, key (the ``by`` value or None) and path. The strip of
+    a cell is the one its ``meta.json`` names, so it always belongs to the rows shown."""
+    df = rs.df
+    if df is None or not len(df) or "cell" not in df:
         return []
     keys = ["env", "method"] + ([by] if by and by in df else [])
-    cells = df[keys + ["train_seed", "config_hash"]].drop_duplicates()
+    cells = df[keys + ["train_seed", "cell"]].drop_duplicates()
     found = []
     for kv, g in cells.groupby(keys, sort=False):
         env, method = kv[0], kv[1]
@@ -312,15 +298,16 @@ def episode_strips(runs: Path, df: pd.DataFrame | None, out: Path, prefix: str =
         tail = prefix if key is None or str(key) == "" else (
             f"{prefix}-h{key}" if by == "h" else f"{prefix}-{key}")
         for _, r in g.sort_values("train_seed").iterrows():
-            p = episode_strip(runs, env, method, int(r["train_seed"]), str(r["config_hash"]),
-                              out, tail)
+            src = rs.strip_of(str(r["cell"]))
+            p = copy_png(src, out / f"{tail}-{env}-{method}-s{int(r['train_seed'])}.png") \
+                if src else None
             if p is not None:
                 found.append({"env": env, "method": method, "seed": int(r["train_seed"]),
                               "key": key, "path": p})
                 break
     env_rank = {e: i for i, e in enumerate(envs_in(df))}
     m_rank = {m: i for i, m in enumerate(LEARNED + REFERENCE)}
-    tags = list(pub.LOSS_SETS)
+    tags = tag_order([f["key"] for f in found])
 
     def key_rank(k):
         if isinstance(k, (int, float, np.integer, np.floating)):

@@ -1,10 +1,11 @@
-"""The HTML report: one self-contained ``index.html`` built from a runs folder alone.
+"""The HTML report: one self-contained ``index.html`` built from a runs folder's result files.
 
-``build_report(runs, out)`` reads ``runs/results/<experiment>-<preset>/`` (episodes.parquet,
-probes.parquet, meta.json, decode strips) and ``runs/evals/<cell>/strip.png``, writes every
-table (.md, .tex, .html) and figure (.png) into ``out`` and an ``index.html`` that embeds the
-images as data URIs, so the one file can be mailed or opened anywhere. It imports neither torch
-nor the models: pandas, matplotlib and jinja2 only (DESIGN.md).
+``build(runs, out)`` reads every ``runs/results/*/`` folder through ``reports.results`` (its
+``meta.json``, its rows and the strips it names), writes every table (.md, .tex, .html) and
+figure (.png) into ``out`` and an ``index.html`` that embeds the images as data URIs, so the one
+file can be mailed or opened anywhere. It imports neither torch nor the models nor the harness:
+pandas, matplotlib and jinja2 only (DESIGN.md). The configs it shows are the resolved configs
+that ran, from ``meta.json``.
 """
 
 from __future__ import annotations
@@ -22,12 +23,14 @@ from markupsafe import Markup
 
 from reports import figures, tables
 from reports import published as pub
+from reports.results import ResultSet, find
 
 EXPERIMENTS = ("table1", "table3", "closeloop", "probes")
+"""The paper's parts, always shown (with "no results yet" when missing); result folders of other
+experiments get a part of their own after these."""
 PART_LABEL = {"table1": "Table 1 (continuous control)", "table3": "Table 3 (component ablation)",
               "closeloop": "Closed-loop interval", "probes": "Probes (state / action R²)",
               "decode": "Physical-state decoding strips", "strips": "Episode strips"}
-PRESET_ORDER = ("paper", "quick", "smoke")
 PROVENANCE_COLS = ("config_hash", "git_commit", "date", "device", "torch_version")
 PROBE_SETTINGS = ("epochs", "hidden", "lr", "batch_size", "val_frac", "frame_skip", "segment",
                   "n_train_episodes", "n_val_episodes", "dataset_hash")
@@ -42,59 +45,6 @@ class Report:
     present: list[str] = field(default_factory=list)
     missing: list[str] = field(default_factory=list)
     errors: list[str] = field(default_factory=list)
-
-
-@dataclass
-class ResultSet:
-    experiment: str
-    preset: str
-    path: Path
-    df: pd.DataFrame | None = None
-    meta: dict = field(default_factory=dict)
-    error: str = ""
-
-    @property
-    def name(self) -> str:
-        return f"{self.experiment}-{self.preset}"
-
-
-# --- reading -------------------------------------------------------------------------------------
-def _preset_rank(p: str) -> tuple:
-    return (PRESET_ORDER.index(p) if p in PRESET_ORDER else len(PRESET_ORDER), p)
-
-
-def find_results(runs: Path) -> dict[str, list[ResultSet]]:
-    """Result folders by experiment, best preset first (paper, quick, smoke, others)."""
-    found: dict[str, list[ResultSet]] = {e: [] for e in EXPERIMENTS}
-    root = Path(runs) / "results"
-    if not root.is_dir():
-        return found
-    for d in sorted(root.iterdir()):
-        if not d.is_dir():
-            continue
-        exp, _, preset = d.name.partition("-")
-        if exp not in found:
-            continue
-        rs = ResultSet(exp, preset or "?", d)
-        try:
-            rs.meta = json.loads((d / "meta.json").read_text()) if (d / "meta.json").exists() \
-                else {}
-        except (OSError, json.JSONDecodeError) as e:
-            rs.error = f"meta.json unreadable: {e}"
-        fname = "probes.parquet" if exp == "probes" else "episodes.parquet"
-        if (d / fname).exists():
-            try:
-                rs.df = pd.read_parquet(d / fname)
-            except Exception as e:  # a corrupt file is reported, not raised
-                rs.error = f"{fname} unreadable: {type(e).__name__}: {e}"
-        found[exp].append(rs)
-    for exp in found:
-        found[exp].sort(key=lambda r: _preset_rank(r.preset))
-    return found
-
-
-def _usable(rs: ResultSet) -> bool:
-    return rs.df is not None and len(rs.df) > 0
 
 
 # --- pieces --------------------------------------------------------------------------------------
@@ -146,9 +96,8 @@ def _uniq(df: pd.DataFrame, col: str) -> str:
         vals = sorted(vals)
     except TypeError:
         vals = sorted(vals, key=str)
-    if col == "tag":
-        order = list(pub.LOSS_SETS)
-        vals = sorted(vals, key=lambda t: (order.index(t) if t in order else 99, str(t)))
+    if col == "tag" and all(isinstance(v, str) for v in vals):
+        vals = tables.tag_order(vals)
     return ", ".join(map(str, vals)) if vals else "-"
 
 
@@ -156,8 +105,8 @@ def protocol_rows(rs: ResultSet) -> list[tuple[str, str]]:
     """The protocol settings of one result set, from meta.json and the episode columns."""
     rows: list[tuple[str, str]] = []
     m = rs.meta
-    if m.get("protocol"):
-        rows.append(("protocol line", str(m["protocol"])))
+    for k, v in (m.get("protocol") or {}).items():
+        rows.append((f"{k} (meta.json)", _short(v)))
     df = rs.df if rs.df is not None else pd.DataFrame()
     for col in ("preset", "env", "method", "tag", "h", "goal_offset", "budget", "start_split",
                 "train_seed", "eval_seed"):
@@ -176,10 +125,6 @@ def protocol_rows(rs: ResultSet) -> list[tuple[str, str]]:
     for col in PROBE_SETTINGS:
         if col in df:
             rows.append((f"probe {col} (in the rows)", _uniq(df, col)))
-    for sec in ("eval", "plan", "probe"):
-        if isinstance(m.get(sec), dict):
-            rows.append((f"{sec} config (meta.json)",
-                         ", ".join(f"{k}={v}" for k, v in m[sec].items())))
     if m.get("wall_s") is not None:
         rows.append(("wall time of the run", f"{m['wall_s']} s"))
     return rows
@@ -218,39 +163,50 @@ def provenance_rows(rs: ResultSet) -> tuple[list[str], list[list[str]], list[str
     return cols, rows, pretty
 
 
-def presets_info() -> dict | None:
-    """Preset values that differ from the dataclass defaults, per preset (and env exceptions).
+def _flat(cfg: dict, prefix: str = "") -> dict[str, object]:
+    out = {}
+    for k, v in cfg.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
 
-    Read from ``harness.config`` (stdlib only at import; ``make_config`` is not called since it
-    imports the env registry). None when it cannot be imported.
-    """
-    try:
-        from harness.config import PRESETS, SECTIONS, Config, _preset_sections, to_dict
-    except Exception:  # noqa: BLE001 - a report must still build without the harness
-        return None
-    envs = list(tables.ENV_ORDER)
-    defaults = to_dict(Config())
-    table: dict[str, dict[str, dict[str, str]]] = {}  # key -> preset -> env -> value
-    for p in PRESETS:
-        for e in envs:
-            try:
-                secs = _preset_sections(p, e)
-            except Exception:  # noqa: BLE001
-                continue
-            for s, vals in secs.items():
-                for k, val in vals.items():
-                    table.setdefault(f"{s}.{k}", {}).setdefault(p, {})[e] = _short(val)
+
+def config_rows(rs: ResultSet) -> list[tuple[str, str]]:
+    """The resolved config that ran, from ``meta.json``: one row per ``section.field``, its value
+    or, where the cells differ, the value per env (or per tag, or per cell)."""
+    cells = {cid: (c, _flat(c.get("config") or {})) for cid, c in rs.cells.items()}
+    keys: list[str] = []
+    for _, flat in cells.values():
+        keys += [k for k in flat if k not in keys]
     rows = []
-    for key in sorted(table, key=lambda k: (SECTIONS.index(k.split(".")[0])
-                                            if k.split(".")[0] in SECTIONS else 99, k)):
-        s, k = key.split(".", 1)
-        d = defaults.get(s, {}).get(k)
-        cells = []
-        for p in PRESETS:
-            per_env = table[key].get(p, {})
-            cells.append(_env_cell(per_env, envs, _short(d)))
-        rows.append([key, _short(d)] + cells)
-    return {"columns": ["field", "default"] + list(PRESETS), "rows": rows}
+    for k in keys:
+        vals = {cid: _short(flat.get(k)) for cid, (_, flat) in cells.items()}
+        if len(set(vals.values())) == 1:
+            rows.append((k, next(iter(vals.values()))))
+            continue
+        for by in ("env", "tag"):
+            groups: dict[str, set[str]] = {}
+            for cid, v in vals.items():
+                groups.setdefault(str(cells[cid][0].get(by, "")), set()).add(v)
+            if all(len(g) == 1 for g in groups.values()):
+                rows.append((k, "; ".join(f"{g}: {next(iter(v))}" for g, v in groups.items())))
+                break
+        else:
+            rows.append((k, "; ".join(f"{cid}: {v}" for cid, v in vals.items())))
+    return rows
+
+
+def scope(rs: ResultSet) -> str:
+    """What a result set covers: preset, envs, methods, seeds and overrides (meta.json)."""
+    m = rs.meta
+    parts = [f"preset {rs.preset}", "envs " + ", ".join(m.get("envs") or []),
+             "methods " + ", ".join(m.get("methods") or []),
+             "training seeds " + ", ".join(map(str, m.get("seeds") or []))]
+    if m.get("overrides"):
+        parts.append("overrides " + " ".join(m["overrides"]))
+    return "; ".join(parts)
 
 
 def _short(v) -> str:
@@ -259,20 +215,10 @@ def _short(v) -> str:
     return str(v)
 
 
-def _env_cell(per_env: dict[str, str], envs: list[str], default: str) -> str:
-    vals = [per_env.get(e, default) for e in envs]
-    if all(x == default for x in vals):
-        return ""
-    common = max(set(vals), key=vals.count)
-    others = [f"{e}: {x}" for e, x in zip(envs, vals) if x != common]
-    return common + (f" ({'; '.join(others)})" if others else "")
-
-
 def published_context() -> dict:
     t1 = tables.table1_spec(pd.DataFrame(), with_published=True)
     t1.name = "published-table1"
-    t3 = [[name, "✓" if a else "", "✓" if b else "", "✓" if c else "", str(pub.TABLE3[name])]
-          for name, (a, b, c) in pub.LOSS_SETS.items()]
+    t3 = [[name, str(val)] for name, val in pub.TABLE3.items()]
     cl = [[str(h), str(val)] for h, val in sorted(pub.CLOSELOOP_MACRO.items())]
     return {"table1": Markup(tables.to_html(t1)), "table3": t3, "closeloop": cl,
             "probe_note": f"state-probe R² {pub.STATE_PROBE_R2_ENC['without L_enc']} without "
@@ -286,7 +232,8 @@ def _section_common(rs: ResultSet) -> dict:
     cols, rows, pkgs = provenance_rows(rs)
     failures = rs.meta.get("failures") or {}
     return {"name": rs.name, "preset": rs.preset, "path": str(rs.path), "error": rs.error,
-            "protocol": protocol_rows(rs), "prov_cols": cols, "prov_rows": rows,
+            "scope": scope(rs) if rs.meta else "", "protocol": protocol_rows(rs),
+            "configs": config_rows(rs), "prov_cols": cols, "prov_rows": rows,
             "packages": pkgs, "failures": [f"{k}: {v}" for k, v in failures.items()],
             "tables": [], "figures": [], "strips": []}
 
@@ -298,43 +245,43 @@ def _strip_caption(s: dict, what: str = "") -> str:
             "success, red: failure), then the goal (blue)")
 
 
-def section_table1(rs: ResultSet, runs: Path, out: Path) -> dict:
+def section_table1(rs: ResultSet, out: Path) -> dict:
     sec = _section_common(rs)
     df = rs.df
     sec["tables"].append(_write_table(tables.table1_spec(df), rs.name, out))
     sec["figures"].append(_fig(figures.table1_figure(df, out, name=f"{rs.name}-sr.png"),
                                "Success rate per env, ours (bars, ± std across training seeds) "
                                "with the published values (ticks).", out))
-    for s in figures.episode_strips(runs, df, out, prefix=f"{rs.name}-strip"):
+    for s in figures.episode_strips(rs, out, prefix=f"{rs.name}-strip"):
         sec["strips"].append(_fig(s["path"], _strip_caption(s), out))
     return sec
 
 
-def section_table3(rs: ResultSet, runs: Path, out: Path) -> dict:
+def section_table3(rs: ResultSet, out: Path) -> dict:
     sec = _section_common(rs)
     df = rs.df
     sec["tables"].append(_write_table(tables.table3_spec(df), rs.name, out))
     sec["figures"].append(_fig(figures.table3_figure(df, out, name=f"{rs.name}-sr.png"),
                                "SR by loss set: ours (± std across training seeds) beside the "
                                "published values.", out))
-    for s in figures.episode_strips(runs, df, out, prefix=f"{rs.name}-strip", by="tag"):
+    for s in figures.episode_strips(rs, out, prefix=f"{rs.name}-strip", by="tag"):
         sec["strips"].append(_fig(s["path"], _strip_caption(s, "loss set"), out))
     return sec
 
 
-def section_closeloop(rs: ResultSet, runs: Path, out: Path) -> dict:
+def section_closeloop(rs: ResultSet, out: Path) -> dict:
     sec = _section_common(rs)
     df = rs.df
     sec["tables"].append(_write_table(tables.closeloop_spec(df), rs.name, out))
     sec["figures"].append(_fig(figures.closeloop_figure(df, out, name=f"{rs.name}.png"),
                                "SR against h per env and macro (bands: ± std across training "
                                "seeds); stars: the paper's macro SR at h=5 and h=25.", out))
-    for s in figures.episode_strips(runs, df, out, prefix=f"{rs.name}-strip", by="h"):
+    for s in figures.episode_strips(rs, out, prefix=f"{rs.name}-strip", by="h"):
         sec["strips"].append(_fig(s["path"], _strip_caption(s, "h"), out))
     return sec
 
 
-def section_probes(rs: ResultSet, runs: Path, out: Path) -> dict:
+def section_probes(rs: ResultSet, out: Path) -> dict:
     sec = _section_common(rs)
     df = rs.df
     sec["tables"].append(_write_table(tables.probe_spec(df), rs.name, out))
@@ -346,7 +293,7 @@ def section_probes(rs: ResultSet, runs: Path, out: Path) -> dict:
         "RWM: the state probe trained on z, evaluated on z and on constructed z~; the action "
         "probe trained on (z_t, z_t+1), evaluated on pairs with one or two constructed points.",
         out))
-    for env, method, p in figures.decode_strips(rs.path, out / f"{rs.name}-decode"):
+    for env, method, p in figures.decode_strips(rs, out / f"{rs.name}-decode"):
         sec["strips"].append(_fig(p, f"{tables.env_label(env)}, {tables.method_label(method)}: "
                                      "states decoded by the state probe and rendered in the "
                                      "simulator along one validation segment. Rows: the "
@@ -357,12 +304,18 @@ def section_probes(rs: ResultSet, runs: Path, out: Path) -> dict:
     return sec
 
 
+def section_tagged(rs: ResultSet, out: Path) -> dict:
+    """An experiment without a section of its own: SR per (method, tag) and env, strips."""
+    sec = _section_common(rs)
+    for t in tables.experiment_tables(rs.experiment, rs.df):
+        sec["tables"].append(_write_table(t, rs.name, out))
+    for s in figures.episode_strips(rs, out, prefix=f"{rs.name}-strip", by="tag"):
+        sec["strips"].append(_fig(s["path"], _strip_caption(s, "tag"), out))
+    return sec
+
+
 BUILDERS = {"table1": section_table1, "table3": section_table3, "closeloop": section_closeloop,
             "probes": section_probes}
-HOW_TO = {"table1": "harness run table1 --preset quick",
-          "table3": "harness run table3 --preset quick",
-          "closeloop": "harness run closeloop --preset quick",
-          "probes": "harness run probes --preset quick"}
 
 
 # --- the report ----------------------------------------------------------------------------------
@@ -371,22 +324,24 @@ def build(runs: Path, out: Path | None = None) -> Report:
     runs = Path(runs)
     out = Path(out) if out is not None else runs / "report"
     out.mkdir(parents=True, exist_ok=True)
-    found = find_results(runs)
+    found = find(runs)
     report = Report(out / "index.html")
+    names = list(EXPERIMENTS) + sorted({rs.experiment for rs in found}
+                                       - set(EXPERIMENTS) - {"?"})
     parts = []
-    for exp in EXPERIMENTS:
+    for exp in names:
         sections = []
-        for rs in found[exp]:
+        for rs in (r for r in found if r.experiment == exp):
             if rs.error and rs.df is None:
                 report.errors.append(f"{rs.name}: {rs.error}")
                 sections.append({**_section_common(rs), "empty": True})
                 continue
-            if not _usable(rs):
+            if not rs.usable:
                 sections.append({**_section_common(rs), "empty": True,
                                  "error": rs.error or "no result rows"})
                 continue
             try:
-                sec = BUILDERS[exp](rs, runs, out)
+                sec = BUILDERS.get(exp, section_tagged)(rs, out)
             except Exception as e:  # one broken result set must not sink the whole report
                 report.errors.append(f"{rs.name}: {type(e).__name__}: {e}")
                 sec = {**_section_common(rs), "empty": True,
@@ -396,8 +351,11 @@ def build(runs: Path, out: Path | None = None) -> Report:
             sections.append(sec)
         ok = [s for s in sections if not s.get("empty")]
         (report.present if ok else report.missing).append(exp)
-        parts.append({"id": exp, "label": PART_LABEL[exp], "sections": sections,
-                      "missing": not ok, "how": HOW_TO[exp]})
+        parts.append({"id": exp, "label": PART_LABEL.get(exp, exp), "sections": sections,
+                      "missing": not ok, "how": f"harness run {exp} --preset quick"})
+    for rs in found:
+        if rs.experiment == "?":  # a folder without a readable meta.json
+            report.errors.append(f"{rs.name}: {rs.error}")
     # sub-parts that can be missing inside present results
     all_secs = [s for p in parts for s in p["sections"] if not s.get("empty")]
     has_strips = any(s["strips"] for p in parts if p["id"] != "probes"
@@ -417,14 +375,13 @@ def build(runs: Path, out: Path | None = None) -> Report:
         "runs": str(runs.resolve()),
         "host": platform.node(),
         "parts": parts,
-        "present": [PART_LABEL[p] for p in report.present],
-        "missing": [PART_LABEL[p] for p in report.missing],
+        "present": [PART_LABEL.get(p, p) for p in report.present],
+        "missing": [PART_LABEL.get(p, p) for p in report.missing],
         "errors": report.errors,
         "missing_figs": missing_figs,
         "has_strips": has_strips,
         "has_decode": has_decode,
         "n_sections": len(all_secs),
-        "presets": presets_info(),
         "published": published_context(),
     }
     env = Environment(loader=FileSystemLoader(str(TEMPLATES)),
@@ -439,7 +396,3 @@ def build(runs: Path, out: Path | None = None) -> Report:
          "generated": ctx["generated"]}, indent=2))
     return report
 
-
-def build_report(runs: Path, out: Path) -> Path:
-    """Build the self-contained report; return the path of ``index.html``."""
-    return build(runs, out).index

@@ -114,15 +114,6 @@ TABLE1: list[PublishedRow] = [
 TABLE1_NOTE = ("Published rows are external references and are not paired controls "
                "(the paper's own caption).")
 
-LOSS_SETS: dict[str, tuple[bool, bool, bool]] = {
-    "int": (True, False, False),
-    "enc+consist": (False, True, True),
-    "int+enc": (True, True, False),
-    "int+consist": (True, False, True),
-    "all": (True, True, True),
-}
-"""Loss set name (the ``tag`` of table3 results) -> (L_int, L_enc, L_consist) switched on."""
-
 TABLE3: dict[str, Value] = {
     "int": v("95.56"),
     "enc+consist": v("39.37"),
@@ -130,7 +121,8 @@ TABLE3: dict[str, Value] = {
     "int+consist": v("95.23"),
     "all": v("96.00"),
 }
-"""Table 3: PushT SR (%) by loss set (training seed 3072)."""
+"""Table 3: PushT SR (%) by loss set (training seed 3072), in the paper's row order; the loss
+set names are the ``tag`` of table3 results."""
 
 CLOSELOOP_MACRO: dict[int, Value] = {5: v("98.33"), 25: v("69.17")}
 """Closed-loop interval: macro SR (%) at h=5 and h=25 (the only values given in the text)."""

@@ -10,14 +10,13 @@ loop): they are never mixed into our measured rows.
 from __future__ import annotations
 
 import html as _html
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
 import pandas as pd
 
 from reports import published as pub
-from reports.aggregate import ENV_ORDER, METHOD_ORDER, fmt, sr_table
+from reports.aggregate import ENV_ORDER, METHOD_ORDER, fmt, mean_std, sr_table
 
 ENV_LABEL = {"pusht": "PushT", "cube": "Cube", "reacher": "Reacher", "tworoom": "TwoRoom",
              "macro": "Macro"}
@@ -29,6 +28,8 @@ METHOD_INFERENCE = {"rwm": "Representation plan + IDM", "lewm": "CEM", "gcidm":
 LEARNED = ("rwm", "gcidm", "lewm")
 REFERENCE = ("random", "noop")
 FORMATS = ("md", "tex", "html")
+LOSS_TERMS = ("loss_int", "loss_enc", "loss_consist")
+"""The row columns of Table 3's loss switches (written by the runner from each cell's config)."""
 
 
 @dataclass
@@ -178,10 +179,18 @@ def table1_spec(df: pd.DataFrame, with_published: bool = True) -> Table:
 
 
 # --- Table 3 -------------------------------------------------------------------------------------
-def _loss_order(tags) -> list[str]:
+def tag_order(tags) -> list[str]:
+    """Loss-set tags in the paper's Table 3 order, then any others."""
     tags = [t for t in tags if isinstance(t, str)]
-    return [t for t in pub.LOSS_SETS if t in tags] + sorted(t for t in tags
-                                                           if t not in pub.LOSS_SETS)
+    return [t for t in pub.TABLE3 if t in tags] + sorted(t for t in tags if t not in pub.TABLE3)
+
+
+def _loss_flags(df: pd.DataFrame, tag: str) -> list[str]:
+    """The L_int / L_enc / L_consist marks of a tag, from its rows' loss columns."""
+    rows = df[df["tag"] == tag] if len(df) and "tag" in df else df.iloc[:0]
+    if not len(rows) or not set(LOSS_TERMS) <= set(rows.columns):
+        return ["?", "?", "?"]
+    return ["✓" if bool(rows[c].iloc[0]) else "" for c in LOSS_TERMS]
 
 
 def table3_spec(df: pd.DataFrame) -> Table:
@@ -191,7 +200,7 @@ def table3_spec(df: pd.DataFrame) -> Table:
     for e in envs:
         cols += [f"{env_label(e)} SR", f"{env_label(e)} hard"]
     cols += ["Seeds", "PushT SR (published)"]
-    tags = _loss_order(pd.unique(df["tag"])) if len(df) else list(pub.LOSS_SETS)
+    tags = tag_order(pd.unique(df["tag"])) if len(df) else list(pub.TABLE3)
     longs = {}
     if len(df):
         for hard in (False, True):
@@ -199,8 +208,7 @@ def table3_spec(df: pd.DataFrame) -> Table:
                                    macro_over="none") if (not hard or "hard" in df) else None
     rows = []
     for t in tags:
-        flags = pub.LOSS_SETS.get(t)
-        row = [t] + (["✓" if f else "" for f in flags] if flags else ["?", "?", "?"])
+        row = [t] + _loss_flags(df, t)
         for e in envs:
             for hard in (False, True):
                 lg = longs[hard]
@@ -294,10 +302,9 @@ def probe_spec(probes: pd.DataFrame, split: str = "val") -> Table:
 
 
 def _r2(x: pd.Series) -> str:
-    if not len(x):
+    m, s, n = mean_std(x)
+    if not n:
         return "-"
-    m = float(x.mean())
-    s = float(x.std(ddof=1)) if len(x) > 1 else math.nan
     return f"{m:.3f}" if np.isnan(s) else f"{m:.3f} ± {s:.3f}"
 
 
@@ -379,14 +386,79 @@ def to_html(t: Table) -> str:
     return "\n".join(out) + "\n"
 
 
+def to_text(t: Table) -> str:
+    """A plain-text table for the terminal: aligned columns, block titles as rules."""
+    rows = [r for b in t.blocks for r in b.rows]
+    widths = [max([len(str(c)) for c in col] + [1]) for col in zip(t.columns, *rows)]
+    al = t.aligns()
+
+    def line(cells) -> str:
+        return "  ".join(str(c).rjust(w) if a == "r" else str(c).center(w) if a == "c"
+                         else str(c).ljust(w) for c, w, a in zip(cells, widths, al)).rstrip()
+
+    total = sum(widths) + 2 * (len(widths) - 1)
+    out = [t.title, line(t.columns), "=" * total]
+    for b in t.blocks:
+        out.append(f"-- {b.title} " + "-" * max(0, total - len(b.title) - 4))
+        out += [line(r) for r in b.rows]
+    return "\n".join(out) + "\n"
+
+
 def render(t: Table, fmt_: str = "md") -> str:
+    if fmt_ == "text":
+        return to_text(t)
     if fmt_ == "md":
         return to_markdown(t)
     if fmt_ == "tex":
         return to_latex(t)
     if fmt_ == "html":
         return to_html(t)
-    raise ValueError(f"unknown table format {fmt_!r}; choose from {', '.join(FORMATS)}")
+    raise ValueError(f"unknown table format {fmt_!r}; choose from text, {', '.join(FORMATS)}")
+
+
+# --- other experiments ---------------------------------------------------------------------------
+def tagged_spec(df: pd.DataFrame, name: str = "results") -> Table:
+    """SR per (method, tag) and env: the table of an experiment without a builder of its own."""
+    envs = envs_in(df)
+    cols = ["Method", "Tag"] + [env_label(e) for e in envs] + ["Macro", "Seeds"]
+    rows = []
+    if len(df):
+        d = df.assign(tag=df["tag"] if "tag" in df else "")
+        long = sr_long(d, keys=("method", "tag", "env"))
+        methods = [m for m in METHOD_ORDER if m in set(d["method"])] + sorted(
+            set(d["method"]) - set(METHOD_ORDER))
+        for m in methods:
+            for t in pd.unique(d[d["method"] == m]["tag"]):
+                sub = long[(long["method"] == m) & (long["tag"] == t)]
+                rows.append([method_label(m), str(t)] + _cells(sub, "tag", t, envs)
+                            + [_seeds(d, method=m, tag=t)])
+    return Table(name, f"{name}: success rate (%)", cols, [Block("Ours, measured", rows)],
+                 [AGG_NOTE, _protocol_note(df)] if len(df) else [], "ll" + "r" * (len(envs) + 2))
+
+
+def experiment_tables(experiment: str, df: pd.DataFrame, published: bool = True) -> list[Table]:
+    """The tables of one experiment's rows (the report's and the terminal's)."""
+    if experiment == "table1":
+        return [table1_spec(df, with_published=published)]
+    if experiment == "table3":
+        return [table3_spec(df)]
+    if experiment == "closeloop":
+        return [closeloop_spec(df)]
+    if experiment == "probes":
+        return [probe_spec(df)]
+    return [tagged_spec(df, experiment)]
+
+
+def protocol_line(meta: dict) -> str:
+    """One line with a results folder's protocol fields (``meta["protocol"]``)."""
+    proto = meta.get("protocol") or {}
+    parts = [f"preset={meta.get('preset', '?')}"]
+    for k, v in proto.items():
+        key = k.split(".", 1)[-1]
+        if key == "horizon" and v == 0:
+            v = "shrinking"
+        parts.append(f"{key}={v}")
+    return "protocol: " + " ".join(parts)
 
 
 # --- string-returning entry points ---------------------------------------------------------------

@@ -1,14 +1,14 @@
 """The objective of every study: the evaluation SR of the harness pipeline, called in-process.
 
 For a trial's params the objective builds one config per env (preset, then the sweep's ``--set``
-overrides, then the trial's overrides), and for each training seed in turn it trains (or reuses)
-the model and evaluates it with :func:`harness.pipeline.ensure_model` and
-:func:`harness.pipeline.evaluate`. After each seed it reports the running mean of the macro SR
-(``trial.report(sr, step=i)``, as cleanrl's tuner does) so that the pruner can stop a poor trial
-after its first seed. Every artifact is content-addressed: a trial that only changes ``plan.h``
-reuses the trained model and the dataset, and a retried trial reuses what its first attempt
-finished. Trials of parallel workers that need the same artifact wait on a file lock rather
-than build it twice.
+overrides, then the trial's overrides), and for each training seed in turn it builds the
+evaluation cell in this process with the harness runner (:func:`harness.scheduler.build`:
+collect, train, evaluate, each skipped when complete). After each seed it reports the running
+mean of the macro SR (``trial.report(sr, step=i)``, as cleanrl's tuner does) so that the pruner
+can stop a poor trial after its first seed. Every artifact is content-addressed: a trial that
+only changes ``plan.h`` reuses the trained model and the dataset, and a retried trial reuses what
+its first attempt finished. Trials of parallel workers that need the same artifact wait on the
+stage's lock rather than build it twice.
 
 Per-trial user attrs: ``overrides`` and ``cells`` (env, seed, SR, hard-goal SR, model and eval
 folders and their config hashes) and ``sr_per_seed`` (macro SR after each seed).
@@ -16,7 +16,6 @@ folders and their config hashes) and ``sr_per_seed`` (macro SR after each seed).
 
 from __future__ import annotations
 
-import contextlib
 import math
 import os
 from dataclasses import dataclass
@@ -25,21 +24,6 @@ from typing import Any, ClassVar
 
 from harness.config import Config, apply_overrides, make_config, stable_hash
 from sweeps.studies import Study
-
-
-@contextlib.contextmanager
-def artifact_lock(runs: Path, folder: Path):
-    """Hold an exclusive lock named after an artifact folder while it is being built."""
-    import fcntl
-
-    lockdir = Path(runs) / "sweeps" / "locks"
-    lockdir.mkdir(parents=True, exist_ok=True)
-    with open(lockdir / f"{folder.parent.name}-{folder.name}.lock", "w") as f:
-        fcntl.flock(f, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(f, fcntl.LOCK_UN)
 
 
 def cell_sr(episodes) -> tuple[float, float]:
@@ -73,8 +57,8 @@ class Objective:
         import optuna
         import pandas as pd
 
-        from harness.pipeline import ensure_dataset, ensure_model, evaluate
-        from harness.runs import dataset_dir, eval_dir, eval_key, model_dir, model_key
+        from harness.runs import eval_key, model_dir, model_key
+        from harness.scheduler import build
 
         runs, method = Path(self.runs), self.study.method
         params = self.study.suggest(trial)
@@ -88,12 +72,8 @@ class Objective:
         for i, seed in enumerate(seeds):
             srs = []
             for env, cfg in cfgs.items():
-                with artifact_lock(runs, dataset_dir(cfg, runs)):
-                    ensure_dataset(cfg, runs)
-                with artifact_lock(runs, model_dir(cfg, method, seed, runs)):
-                    mdir = ensure_model(cfg, method, seed, runs)
-                with artifact_lock(runs, eval_dir(cfg, method, seed, runs)):
-                    edir = evaluate(cfg, method, seed, runs)
+                edir = build(cfg, method, seed, runs, "eval")
+                mdir = model_dir(cfg, method, seed, runs)
                 sr, sr_hard = cell_sr(pd.read_parquet(edir / "episodes.parquet",
                                                       columns=["eval_seed", "success", "hard"]))
                 srs.append(sr)

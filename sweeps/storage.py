@@ -17,7 +17,8 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from harness.config import ConfigError, stable_hash
+from harness.config import ConfigError
+from harness.runs import suffixed
 
 RDB_SCHEMES = ("postgresql", "mysql", "sqlite")
 DRIVER_HINTS = {
@@ -47,7 +48,7 @@ def study_key(study: str, preset: str, envs: tuple[str, ...] | list[str],
         extra["envs"] = list(envs)
     if overrides:
         extra["overrides"] = list(overrides)
-    return f"{key}-{stable_hash(extra, 8)}" if extra else key
+    return suffixed(key, extra)
 
 
 def sweep_dir(runs: Path, key: str) -> Path:

@@ -6,7 +6,8 @@ config field's type. A parameter is a config key ``section.field`` (any int, flo
 field of :class:`harness.config.Config`) or one of two special names:
 
 - ``seed``: the training seed of the trial (instead of every ``eval.train_seeds``);
-- ``loss_set``: a name of :data:`LOSS_SETS`, setting ``model.loss_int/loss_enc/loss_consist``.
+- ``loss_set``: a name of Table 3's loss sets (``harness.experiments.LOSS_SETS``), setting
+  ``rwm.loss_int/loss_enc/loss_consist``.
 
 A study whose parameters are all lists is a grid (:class:`optuna.samplers.GridSampler`, every
 point once); any range makes it a TPE study. Every study prunes with a
@@ -21,28 +22,19 @@ from __future__ import annotations
 import itertools
 import math
 import typing
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from typing import Any
 
-from harness.config import SECTIONS, Config, ConfigError, apply_overrides
-
-LOSS_SETS: dict[str, tuple[bool, bool, bool]] = {
-    "int": (True, False, False),
-    "enc+consist": (False, True, True),
-    "int+enc": (True, True, False),
-    "int+consist": (True, False, True),
-    "all": (True, True, True),
-}
-"""Table 3's loss sets: name -> (L_int, L_enc, L_consist) switched on (``all`` is the default)."""
-
-H_VALUES: tuple[int, ...] = (5, 10, 15, 20, 25)
-"""The paper's closed-loop intervals h (env steps between two replans)."""
-
-TRAIN_SEEDS: tuple[int, ...] = (0, 42, 3072)
-"""The paper's training seeds."""
-
-ABLATION_SEED = 3072
-"""The paper's training seed for every ablation (Table 3, closed-loop interval)."""
+from harness.config import (
+    DEFAULT_PRESET,
+    PAPER_TRAIN_SEEDS,
+    SECTIONS,
+    Config,
+    ConfigError,
+    apply_overrides,
+    make_config,
+)
+from harness.experiments import H_VALUES, LOSS_SETS, loss_set_overrides
 
 SEED_PARAM = "seed"
 LOSS_SET_PARAM = "loss_set"
@@ -66,7 +58,8 @@ class Range:
 
 
 def _field_type(key: str) -> type:
-    """The Python type of a config key ``section.field`` (or a special parameter)."""
+    """The Python type of a config key ``section.field`` (or a special parameter); a
+    ``Literal`` of strings counts as ``str``."""
     if key == SEED_PARAM:
         return int
     if key == LOSS_SET_PARAM:
@@ -78,12 +71,14 @@ def _field_type(key: str) -> type:
     if section not in SECTIONS:
         raise StudyError(f"unknown search-space key {key!r}: section must be one of "
                          f"{', '.join(SECTIONS)}")
-    sub = getattr(Config(), section)
-    hints = typing.get_type_hints(type(sub))
-    if name not in hints:
-        valid = ", ".join(f.name for f in fields(sub))
-        raise StudyError(f"unknown search-space key {key!r}; valid {section} keys: {valid}")
-    typ = hints[name]
+    fields = Config.model_fields[section].annotation.model_fields
+    if name not in fields:
+        raise StudyError(f"unknown search-space key {key!r}; valid {section} keys: "
+                         f"{', '.join(fields)}")
+    typ = fields[name].annotation
+    if typing.get_origin(typ) is typing.Literal and all(isinstance(a, str)
+                                                         for a in typing.get_args(typ)):
+        typ = str
     if typ not in (int, float, bool, str):
         raise StudyError(f"search-space key {key!r} has type {typ}, which a sweep cannot vary "
                          f"(only int, float, bool and str fields)")
@@ -120,8 +115,9 @@ def _as_range(key: str, spec: Any) -> Range | None:
     return None
 
 
-def validate_space(space: dict[str, Any]) -> None:
-    """Check every key, choice and range; raise :class:`StudyError` naming the problem."""
+def validate_space(space: dict[str, Any], env: str = "pusht") -> None:
+    """Check every key, choice and range (against ``env``'s config); raise :class:`StudyError`
+    naming the problem."""
     if not isinstance(space, dict) or not space:
         raise StudyError("a search space must be a non-empty dict of parameter -> choices")
     for key, spec in space.items():
@@ -152,7 +148,8 @@ def validate_space(space: dict[str, Any]) -> None:
         else:
             raise StudyError(f"bad search space for {key!r}: {spec!r}; expected a list of "
                              f"choices or a (low, high) range")
-        for v in checks:  # the harness's own range checks (plan.h >= 1, known encoder, ...)
+        base = make_config(DEFAULT_PRESET, env)
+        for v in checks:  # the config's own validation (plan.h >= 1, known encoder, ...)
             if key == SEED_PARAM:
                 if v < 0:
                     raise StudyError(f"bad choice {v!r} for {key!r}: seeds must be >= 0")
@@ -162,7 +159,7 @@ def validate_space(space: dict[str, Any]) -> None:
                                      f"{', '.join(LOSS_SETS)}")
             else:
                 try:
-                    apply_overrides(Config(), [f"{key}={format_value(v)}"])
+                    apply_overrides(base, [f"{key}={format_value(v)}"])
                 except ConfigError as e:
                     raise StudyError(f"bad choice {v!r} for {key!r}: {e}") from None
 
@@ -193,13 +190,11 @@ class Study:
                 env_name(e)
             except ValueError as err:
                 raise StudyError(f"study {self.name!r}: {err}") from None
-        validate_space(self.space)
-        if self.method != "rwm":
-            from harness.config import METHODS
+        validate_space(self.space, self.envs[0])
+        from models.methods import METHODS
 
-            if self.method not in METHODS:
-                raise StudyError(f"unknown method {self.method!r}; choose from "
-                                 f"{', '.join(METHODS)}")
+        if self.method not in METHODS:
+            raise StudyError(f"unknown method {self.method!r}; choose from {', '.join(METHODS)}")
         return self
 
     # --- the sampler's view -----------------------------------------------------------------
@@ -256,9 +251,7 @@ class Study:
             if key == SEED_PARAM:
                 continue
             if key == LOSS_SET_PARAM:
-                li, le, lc = LOSS_SETS[v]
-                out += [f"model.loss_int={format_value(li)}", f"model.loss_enc={format_value(le)}",
-                        f"model.loss_consist={format_value(lc)}"]
+                out += list(loss_set_overrides(v))
             else:
                 out.append(f"{key}={format_value(v)}")
         return out
@@ -281,18 +274,18 @@ class Study:
 
 
 STUDIES: dict[str, Study] = {s.name: s for s in (
-    Study("seeds", ("pusht",), {SEED_PARAM: list(TRAIN_SEEDS)},
+    Study("seeds", ("pusht",), {SEED_PARAM: list(PAPER_TRAIN_SEEDS)},
           "SR of the default RWM per training seed (0, 42, 3072): the seed spread."),
     Study("loss_weights", ("pusht",),
-          {"model.lambda_enc": [0.0, 0.1, 0.5, 1.0, 2.0],
-           "model.lambda_consist": [0.0, 0.1, 0.5, 1.0, 2.0]},
+          {"rwm.lambda_enc": [0.0, 0.1, 0.5, 1.0, 2.0],
+           "rwm.lambda_consist": [0.0, 0.1, 0.5, 1.0, 2.0]},
           "Weights of L_enc and L_consist (the paper gives none), 5 x 5 grid."),
     Study("h", ("pusht", "reacher"), {"plan.h": list(H_VALUES)},
           "Closed-loop interval h; h is not in the model key, so no retraining."),
     Study("loss_sets", ("pusht",), {LOSS_SET_PARAM: list(LOSS_SETS)},
           "Table 3's five loss sets as one categorical parameter."),
     Study("default", ("pusht",),
-          {"model.lambda_enc": [0.0, 0.5, 1.0], "model.lambda_consist": [0.0, 0.5, 1.0],
+          {"rwm.lambda_enc": [0.0, 0.5, 1.0], "rwm.lambda_consist": [0.0, 0.5, 1.0],
            "plan.h": [5, 15]},
           "lambda_enc x lambda_consist x h (3 x 3 x 2 = 18 points, 9 models per seed): "
           "sized for the quick preset."),

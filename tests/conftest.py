@@ -37,9 +37,22 @@ def smoke_cfg():
 @pytest.fixture(scope="session")
 def smoke_model(smoke_runs, smoke_cfg):
     """``smoke_model(env, method)`` -> run folder of a smoke-trained model (cached)."""
-    from harness.pipeline import ensure_model
+    from harness.scheduler import build
 
     def get(env: str = "tworoom", method: str = "rwm", seed: int = 0):
-        return ensure_model(smoke_cfg(env), method, seed, smoke_runs)
+        return build(smoke_cfg(env), method, seed, smoke_runs, "train")
+
+    return get
+
+
+@pytest.fixture(scope="session")
+def smoke_dataset(smoke_runs, smoke_cfg):
+    """``smoke_dataset(env, *overrides)`` -> the opened smoke dataset (collected once)."""
+    from harness.stages import collect, open_dataset
+
+    def get(env: str = "tworoom", *overrides: str):
+        cfg = smoke_cfg(env, *overrides)
+        collect(cfg, smoke_runs)
+        return open_dataset(cfg, smoke_runs, verify=False)
 
     return get

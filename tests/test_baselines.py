@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from harness.config import make_config, to_dict
+from harness.stages import evaluate
 
 N, D, DIRS = 512, 16, 128  # SIGReg samples, dimension, directions
 B, K, A, FS = 3, 3, 2, 5  # predictor batch, context, action dim, frame skip
@@ -22,7 +23,7 @@ def _lewm(action_dim: int = A):
     from models.lewm import LeWMModule
 
     cfg = make_config("smoke", "tworoom")
-    return LeWMModule(model=to_dict(cfg.model), train=to_dict(cfg.train),
+    return LeWMModule(model=to_dict(cfg.model), lewm=to_dict(cfg.lewm), train=to_dict(cfg.train),
                       resolution=cfg.data.resolution, action_dim=action_dim, total_steps=10)
 
 
@@ -94,9 +95,9 @@ def test_gcidm_remaining_horizon():
 
     cfg = make_config("smoke", "tworoom")
     lewm = _lewm()
-    mod = GCIDMModule(model=to_dict(cfg.model), train=to_dict(cfg.train),
-                      resolution=cfg.data.resolution, action_dim=A, total_steps=10,
-                      lewm_hparams=dict(lewm.hparams))
+    mod = GCIDMModule(model=to_dict(cfg.model), gcidm=to_dict(cfg.gcidm),
+                      train=to_dict(cfg.train), resolution=cfg.data.resolution, action_dim=A,
+                      total_steps=10, lewm_hparams=dict(lewm.hparams))
     pl = gcidm_planner(mod, cfg.plan)
     assert pl.remaining(np.array([25, 23, 5, 1, 0, -7, 500])).tolist() == [5, 5, 1, 1, 1, 1, 10]
     assert not any(p.requires_grad for p in mod.lewm.parameters())
@@ -108,8 +109,7 @@ def test_gcidm_remaining_horizon():
 def test_train_and_evaluate_smoke(method, smoke_model, smoke_cfg, smoke_runs):
     import pandas as pd
 
-    from harness.pipeline import evaluate
-    from harness.runs import read_json
+    from envs.files import read_json
 
     run = smoke_model("tworoom", method)
     summary = read_json(run / "summary.json")

@@ -1,11 +1,15 @@
-"""Configs: presets, overrides and their errors, hashing."""
+"""Configs: presets, overrides, one validation for the CLI, files and checkpoints, hashing."""
+
+import json
 
 import pytest
 
 from harness.config import (
     PRESETS,
+    SECTIONS,
     ConfigError,
     apply_overrides,
+    describe,
     from_dict,
     make_config,
     stable_hash,
@@ -18,7 +22,7 @@ from harness.config import (
 def test_presets_resolve(preset, env):
     cfg = make_config(preset, env)
     assert cfg.env == env and cfg.preset == preset
-    assert from_dict(to_dict(cfg)) == cfg
+    assert from_dict(json.loads(json.dumps(to_dict(cfg)))) == cfg
 
 
 def test_paper_preset_is_table4():
@@ -34,23 +38,80 @@ def test_paper_preset_is_table4():
 
 def test_overrides_are_typed():
     cfg = apply_overrides(make_config("smoke", "pusht"),
-                          ["train.lr=1e-3", "model.loss_enc=false", "eval.eval_seeds=0,1",
-                           "model.encoder=cnn"])
-    assert cfg.train.lr == 1e-3 and cfg.model.loss_enc is False
-    assert cfg.eval.eval_seeds == (0, 1)
+                          ["train.lr=1e-3", "rwm.loss_enc=false", "eval.eval_seeds=0,1",
+                           "model.encoder=cnn", "lewm.sigreg_weight=0.2"])
+    assert cfg.train.lr == 1e-3 and cfg.rwm.loss_enc is False
+    assert cfg.eval.eval_seeds == (0, 1) and cfg.lewm.sigreg_weight == 0.2
+
+
+def test_override_order_does_not_matter():
+    base = make_config("smoke", "tworoom")
+    a = apply_overrides(base, ["eval.start_split=heldout", "train.heldout_frac=0.25"])
+    b = apply_overrides(base, ["train.heldout_frac=0.25", "eval.start_split=heldout"])
+    assert a == b and a.eval.start_split == "heldout"
 
 
 @pytest.mark.parametrize("bad,needle", [
-    ("train.nope=1", "valid train keys"),
-    ("nope.lr=1", "unknown config section"),
-    ("train.lr=abc", "expected float"),
+    ("train.nope=1", "unknown key 'train.nope'; valid train keys: max_steps, "),
+    ("nope.lr=1", "unknown config section 'nope'; choose from data, model, rwm"),
+    ("train.lr=abc", "bad value 'abc' for train.lr: expected float"),
     ("train.lr", "expected section.field=value"),
-    ("model.encoder=resnet", "model.encoder"),
-    ("model.loss_int=maybe", "expected bool"),
+    ("model.encoder=resnet", "model.encoder: input should be 'cnn' or 'vit_tiny'"),
+    ("rwm.loss_int=maybe", "for rwm.loss_int: expected bool"),
+    ("eval.train_seeds=", "eval.train_seeds: tuple should have at least 1 item"),
+    ("eval.eval_seeds=0,-1", "greater than or equal to 0"),
+    ("plan.h=0", "plan.h: input should be greater than or equal to 1"),
+    ("train.val_frac=1", "train.val_frac: input should be less than 1"),
+    ("model.lambda_enc=0.5", "unknown key 'model.lambda_enc'; valid model keys"),
+    ("eval.start_split=heldout", "needs train.heldout_frac > 0"),
+    ("model.encoder=vit_tiny", "needs data.resolution a multiple of 14"),
+    ("data.policy=random", "unknown data.policy 'random' for pusht; choose from weak"),
 ])
-def test_bad_overrides(bad, needle):
-    with pytest.raises(ConfigError, match=needle):
+def test_bad_overrides_are_one_line(bad, needle):
+    with pytest.raises(ConfigError) as e:
         apply_overrides(make_config("smoke", "pusht"), [bad])
+    assert needle in str(e.value) and "\n" not in str(e.value), str(e.value)
+
+
+def test_losses_all_off_is_refused():
+    with pytest.raises(ConfigError, match="at least one RWM loss term must be on"):
+        apply_overrides(make_config("smoke", "pusht"),
+                        ["rwm.loss_int=false", "rwm.loss_enc=false", "rwm.loss_consist=false"])
+
+
+@pytest.mark.parametrize("path,value,needle", [
+    (("model", "encoder"), "resnet", "bad value 'resnet' for model.encoder"),
+    (("eval", "train_seeds"), [], "eval.train_seeds: tuple should have at least 1 item"),
+    (("train", "nope"), 1, "unknown key 'train.nope'"),
+    (("data", "episodes"), 0, "bad value 0 for data.episodes"),
+])
+def test_a_file_is_validated_as_strictly_as_the_cli(path, value, needle):
+    d = to_dict(make_config("smoke", "tworoom"))
+    d[path[0]][path[1]] = value
+    with pytest.raises(ConfigError, match=needle.replace("(", r"\(")):
+        from_dict(d)
+
+
+def test_a_checkpoint_config_is_validated_by_the_models_schema():
+    from envs.config import parse
+    from models.config import ModelConfig
+
+    with pytest.raises(ConfigError, match="bad value 'resnet' for model.encoder"):
+        parse(ModelConfig, {"encoder": "resnet"}, "model")
+    with pytest.raises(ConfigError, match="unknown key 'model.sigreg_weight'"):
+        parse(ModelConfig, {"sigreg_weight": 0.09}, "model")
+
+
+def test_configs_are_frozen():
+    cfg = make_config("smoke", "pusht")
+    with pytest.raises(Exception, match="frozen"):
+        cfg.train.lr = 1.0
+
+
+def test_every_field_is_documented():
+    for section in SECTIONS:
+        for name, doc in describe(section):
+            assert doc, f"{section}.{name} has no docstring"
 
 
 def test_unknown_preset_and_env():
@@ -62,6 +123,6 @@ def test_unknown_preset_and_env():
 
 def test_hash_changes_with_config():
     a = make_config("smoke", "pusht")
-    b = apply_overrides(a, ["model.lambda_enc=0.5"])
+    b = apply_overrides(a, ["rwm.lambda_enc=0.5"])
     assert stable_hash(a) != stable_hash(b)
     assert stable_hash(a) == stable_hash(make_config("smoke", "pusht"))

@@ -6,14 +6,16 @@ import numpy as np
 import pytest
 
 from envs.collect import collect
+from envs.config import DataConfig
 from envs.dataset import MANIFEST, DatasetError, SegmentView, TrajectoryDataset
 
 EPISODES, STEPS, RES = 4, 30, 32
 
 
 def _collect(path, workers=1, seed=0):
-    return collect("tworoom", path, episodes=EPISODES, episode_steps=STEPS, resolution=RES,
-                   seed=seed, workers=workers, episodes_per_shard=2)
+    data = DataConfig(policy="expert", episodes=EPISODES, episode_steps=STEPS, resolution=RES,
+                      seed=seed, workers=workers, episodes_per_shard=2)
+    return collect("tworoom", data, path)
 
 
 @pytest.fixture(scope="module")
@@ -30,7 +32,7 @@ def test_round_trip(ds_path):
     assert ds.last.sum() == EPISODES
     m = json.loads((ds_path / MANIFEST).read_text())
     assert m["rows"] == len(ds) and m["env_steps"] == EPISODES * STEPS
-    assert m["policy"] == "tworoom_noisy_expert"
+    assert m["policy"] == "tworoom_noisy_expert" and m["config"]["data"]["policy"] == "expert"
     # re-rendering a stored state reproduces the stored image
     from envs import make_env
 
@@ -126,3 +128,19 @@ def test_interrupted_collection_is_not_complete_and_resumes(ds_path, tmp_path, m
     monkeypatch.setattr(col, "_collect_shard", real)
     _collect(out)
     assert TrajectoryDataset(out).content_hash == TrajectoryDataset(ds_path).content_hash
+
+
+def test_policies_are_registered_per_env():
+    from envs import DEFAULT_POLICY, POLICIES, make_policy
+    from envs.config import ConfigError
+    from harness.config import apply_overrides, make_config
+
+    assert set(DEFAULT_POLICY) == set(POLICIES) and all(
+        DEFAULT_POLICY[e] in POLICIES[e] for e in POLICIES)
+    for env in POLICIES:  # make_config writes the default policy into the config
+        assert make_config("smoke", env).data.policy == DEFAULT_POLICY[env]
+    assert make_policy("pusht", "weak", action_scale=0.25).action_scale == 0.25
+    with pytest.raises(ConfigError, match="unknown data.policy 'oracle' for pusht; choose from weak"):
+        apply_overrides(make_config("smoke", "pusht"), ["data.policy=oracle"])
+    with pytest.raises(ConfigError, match="choose from expert"):
+        make_policy("tworoom", "weak")

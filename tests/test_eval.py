@@ -70,12 +70,9 @@ def test_success_counts_at_any_step():
     assert res[0].steps_to_success == 3
 
 
-def test_start_rows_respect_the_offset(tmp_path):
-    from harness.config import apply_overrides
-    from harness.pipeline import load_dataset
-
-    cfg = apply_overrides(make_config("smoke", "tworoom"), ["eval.episodes=50"])
-    ds = load_dataset(cfg, tmp_path)
+def test_start_rows_respect_the_offset(smoke_cfg, smoke_dataset):
+    cfg = smoke_cfg("tworoom", "eval.episodes=50")
+    ds = smoke_dataset("tworoom")
     rows = sample_starts(ds, cfg.eval, eval_seed=0)
     assert len(rows) == 50
     assert np.all(rows + cfg.eval.goal_offset <= ds.ep_last[rows])
@@ -111,48 +108,95 @@ def test_aggregation_on_a_hand_made_table():
 
 
 def test_table1_skips_finished_cells_and_resumes(tmp_path):
-    from harness.experiments import run_table1
-    from harness.runs import eval_dir, model_dir, read_json
+    from envs.files import read_json
+    from harness.experiments import plan, run
+    from harness.runs import eval_dir, model_dir
 
-    df, out = run_table1("smoke", ["tworoom"], ["rwm"], tmp_path, workers=2)
+    p = plan("table1", preset="smoke", runs=tmp_path, envs=["tworoom"], methods=["rwm"])
+    out = run(p, tmp_path, workers=2)
+    df = pd.read_parquet(out / "episodes.parquet")
     assert set(df.method) == {"rwm", "random", "noop"}
-    assert (out / "episodes.parquet").exists()
+    meta = read_json(out / "meta.json")
+    assert meta["failures"] == {} and set(meta["cells"]) == {
+        "tworoom-rwm-s0", "tworoom-random-s0", "tworoom-noop-s0"}
     cfg = make_config("smoke", "tworoom")
     ev, md = eval_dir(cfg, "rwm", 0, tmp_path), model_dir(cfg, "rwm", 0, tmp_path)
     stamp = (ev / "episodes.parquet").stat().st_mtime
     # a second run does no work
-    df2, _ = run_table1("smoke", ["tworoom"], ["rwm"], tmp_path, workers=2)
+    df2 = pd.read_parquet(run(p, tmp_path, workers=2) / "episodes.parquet")
     assert (ev / "episodes.parquet").stat().st_mtime == stamp
     pd.testing.assert_frame_equal(df.reset_index(drop=True), df2.reset_index(drop=True))
     # simulate a kill during training (checkpoint kept, no final model) and during eval
     (md / "model.ckpt").unlink()
     (md / "status.json").unlink()
     (md / "summary.json").unlink()
-    for p in ev.glob("*.parquet"):
-        p.unlink()
+    for q in ev.glob("*.parquet"):
+        q.unlink()
     (ev / "status.json").unlink()
-    df3, _ = run_table1("smoke", ["tworoom"], ["rwm"], tmp_path, workers=2)
+    df3 = pd.read_parquet(run(p, tmp_path, workers=2) / "episodes.parquet")
     assert read_json(md / "status.json")["state"] == "done"
     assert read_json(md / "summary.json")["steps"] == cfg.train.max_steps
     assert len(df3) == len(df)
     assert (ev / "episodes.parquet").exists()
 
 
-def test_heldout_start_split_uses_episodes_kept_out_of_training(tmp_path):
-    from harness.config import ConfigError, apply_overrides
-    from harness.pipeline import load_dataset
+def test_evaluation_never_collects_or_trains(tmp_path, smoke_cfg):
+    from harness.stages import MissingInput, collect, evaluate
+
+    cfg = smoke_cfg("tworoom")
+    with pytest.raises(MissingInput, match="no dataset"):
+        evaluate(cfg, "rwm", 0, tmp_path)
+    collect(cfg, tmp_path)
+    with pytest.raises(MissingInput, match="no trained rwm model"):
+        evaluate(cfg, "rwm", 0, tmp_path)
+    assert not (tmp_path / "models").exists()
+
+
+def test_heldout_start_split_uses_episodes_kept_out_of_training(smoke_runs, smoke_cfg,
+                                                               smoke_dataset):
+    """The evaluation stage itself draws its start rows from the held-out episodes only: with
+    ``start_split=all`` the same draw reaches other episodes, so ignoring the setting fails."""
+    from harness.config import ConfigError
+    from harness.scheduler import build
     from models.data import SegmentDataModule
 
-    base = make_config("smoke", "tworoom")
     with pytest.raises(ConfigError, match="heldout_frac"):
-        apply_overrides(base, ["eval.start_split=heldout"])
-    cfg = apply_overrides(base, ["train.heldout_frac=0.25", "eval.start_split=heldout"])
-    ds = load_dataset(cfg, tmp_path)
+        smoke_cfg("tworoom", "eval.start_split=heldout")
+    over = ("train.heldout_frac=0.25", "eval.episodes=20")
+    ds = smoke_dataset("tworoom")
+    cfg = smoke_cfg("tworoom", *over, "eval.start_split=heldout")
     dm = SegmentDataModule(ds, frame_skip=5, segment=3, history=3, batch_size=8,
                            heldout_frac=cfg.train.heldout_frac)
     trained = set(ds.episode[dm.train_anchors]) | set(ds.episode[dm.val_anchors])
     held = set(dm.heldout_episodes)
     assert held and not (held & trained)
-    _, episodes = ds.episode_split(cfg.train.heldout_frac, seed=0)
-    starts = sample_starts(ds, cfg.eval, 0, episodes)
-    assert set(ds.episode[starts]) <= held
+    starts = {}
+    for split in ("heldout", "all"):
+        c = smoke_cfg("tworoom", *over, f"eval.start_split={split}")
+        out = build(c, "rwm", 0, smoke_runs, "eval")
+        starts[split] = pd.read_parquet(out / "episodes.parquet").start_row.to_numpy()
+    assert set(ds.episode[starts["heldout"]]) <= held
+    assert set(ds.episode[starts["all"]]) - held  # the default split does reach other episodes
+
+
+def test_stage_lock_is_exclusive_and_says_it_waits(tmp_path):
+    import threading
+    import time
+
+    from harness.runs import artifact_lock
+
+    folder = tmp_path / "models" / "x"
+    order, messages = [], []
+
+    def second():
+        with artifact_lock(folder, on_wait=messages.append):
+            order.append("second")
+
+    with artifact_lock(folder):
+        t = threading.Thread(target=second)
+        t.start()
+        time.sleep(0.3)
+        order.append("first")
+    t.join(5)
+    assert order == ["first", "second"]
+    assert messages and "waiting for" in messages[0] and str(folder) in messages[0]

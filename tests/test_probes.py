@@ -4,7 +4,6 @@ every env, the smoke end-to-end probe (parquet + decoding strip, cached features
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 
@@ -14,8 +13,8 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 import torch  # noqa: E402
 
-from harness.config import ProbeConfig  # noqa: E402
 from probes import features as F  # noqa: E402
+from probes.config import ProbeConfig  # noqa: E402
 from probes.probe import evaluate_probe, fit_probe, r2_score  # noqa: E402
 
 torch.set_num_threads(1)
@@ -23,7 +22,6 @@ torch.set_num_threads(1)
 N, Q = 4000, 3  # synthetic samples, state dims
 FS, L = 2, 3  # frame skip, segment of the fake dataset
 EP_LENS = (12, 9)  # rows per fake episode
-HAS_LEWM = importlib.util.find_spec("models.lewm") is not None
 
 
 def _states(n: int = N, seed: int = 0) -> np.ndarray:
@@ -151,10 +149,8 @@ def test_index_construction(all_rows):
 
 
 # --- the dataset side: episode split and state mapping ------------------------------------------
-def test_episode_split_disjoint(smoke_cfg, smoke_runs):
-    from harness.pipeline import load_dataset
-
-    ds = load_dataset(smoke_cfg("tworoom"), smoke_runs, verify=False)
+def test_episode_split_disjoint(smoke_dataset):
+    ds = smoke_dataset("tworoom")
     train, val = ds.episode_split(0.2, seed=0)
     assert len(val) >= 1 and len(train) >= 1
     assert not set(train) & set(val) and set(train) | set(val) == set(ds.episodes)
@@ -192,12 +188,14 @@ def test_to_full_state_round_trip(env_name):
 
 
 # --- end to end ----------------------------------------------------------------------------------
-def test_probe_end_to_end(smoke_cfg, smoke_runs, monkeypatch):
+def test_probe_end_to_end(smoke_cfg, smoke_runs, smoke_model, monkeypatch):
     import pandas as pd
 
-    from probes.run import probe
+    from harness.stages import probe
 
-    df = probe(smoke_cfg("tworoom"), "rwm", 0, smoke_runs)
+    smoke_model("tworoom", "rwm")
+    folder = probe(smoke_cfg("tworoom"), "rwm", 0, smoke_runs)
+    df = pd.read_parquet(folder / "probes.parquet")
     got = set(zip(df.probe, df.eval_on, df.split))
     want = {("state", e, s) for e in F.STATE_SETS for s in ("train", "val")} | \
         {("action", e, s) for e in F.ACTION_SETS for s in ("train", "val")}
@@ -207,12 +205,11 @@ def test_probe_end_to_end(smoke_cfg, smoke_runs, monkeypatch):
         assert col in df.columns
     assert (df.env == "tworoom").all() and (df.method == "rwm").all()
     assert (df.n > 0).all() and np.isfinite(df.r2).all()
+    assert df.device.iloc[0].startswith("cpu")
     assert set(json.loads(df.r2_per_dim.iloc[0])) == {"agent_x", "agent_y"}
     act = json.loads(df[df.probe == "action"].r2_per_dim.iloc[0])
     assert len(act) == 5 * 2  # frame_skip x action_dim
-    folder = smoke_runs / "probes" / f"tworoom-rwm-s0-{df.config_hash.iloc[0]}"
-    assert (folder / "probes.parquet").exists() and (folder / "decode.png").exists()
-    pd.testing.assert_frame_equal(pd.read_parquet(folder / "probes.parquet"), df)
+    assert folder.name.endswith(df.config_hash.iloc[0]) and (folder / "decode.png").exists()
     from PIL import Image
 
     img = np.asarray(Image.open(folder / "decode.png"))
@@ -223,37 +220,35 @@ def test_probe_end_to_end(smoke_cfg, smoke_runs, monkeypatch):
         raise AssertionError("features were re-encoded")
 
     monkeypatch.setattr(F, "encode_rows", boom)
-    again = probe(smoke_cfg("tworoom"), "rwm", 0, smoke_runs)
-    pd.testing.assert_frame_equal(again, df)
+    assert probe(smoke_cfg("tworoom"), "rwm", 0, smoke_runs) == folder
     other = probe(smoke_cfg("tworoom", "probe.hidden=8"), "rwm", 0, smoke_runs)
-    assert other.config_hash.iloc[0] != df.config_hash.iloc[0]
-    assert (other.hidden == 8).all()
+    odf = pd.read_parquet(other / "probes.parquet")
+    assert other != folder and (odf.hidden == 8).all()
+    assert odf.config_hash.iloc[0] != df.config_hash.iloc[0]
 
 
-def test_run_probes_writes_results(smoke_runs):
+def test_probes_experiment_writes_results(smoke_runs):
     import pandas as pd
 
-    from probes.run import run_probes
+    from envs.files import read_json
+    from harness.experiments import plan, run
 
-    out = run_probes("smoke", ["tworoom"], smoke_runs)
+    p = plan("probes", preset="smoke", runs=smoke_runs, envs=["tworoom"])
+    assert {c.method for c in p.cells} == {"rwm", "lewm"} and p.seeds == [0]
+    out = run(p, smoke_runs, workers=0)
     df = pd.read_parquet(out / "probes.parquet")
-    assert set(df.method) == ({"rwm", "lewm"} if HAS_LEWM else {"rwm"})
-    assert (out / "decode-tworoom-rwm.png").exists()
-    assert out == smoke_runs / "results" / "probes-smoke"
-
-
-@pytest.mark.skipif(not HAS_LEWM, reason="models/lewm.py is not written yet")
-def test_probe_lewm(smoke_cfg, smoke_runs):
-    from probes.run import probe
-
-    df = probe(smoke_cfg("tworoom"), "lewm", 0, smoke_runs)
-    assert len(df) == 10 and (df.method == "lewm").all()
+    assert set(df.method) == {"rwm", "lewm"} and set(df.cell) == {"tworoom-rwm-s0",
+                                                                  "tworoom-lewm-s0"}
+    meta = read_json(out / "meta.json")
+    assert meta["experiment"] == "probes" and meta["failures"] == {}
+    assert (out / meta["cells"]["tworoom-rwm-s0"]["strip"]).exists()
+    assert out.parent == smoke_runs / "results" and out.name.startswith("probes-smoke-")
 
 
 # --- the CLI -------------------------------------------------------------------------------------
 @pytest.mark.parametrize("args,needle", [
     (["--env", "nowhere"], "unknown env"),
-    (["--env", "tworoom", "--method", "gcidm"], "unknown probe method"),
+    (["--env", "tworoom", "--method", "gcidm"], "unknown method 'gcidm' for probes"),
     (["--env", "tworoom", "--set", "probe.nope=1"], "unknown key"),
 ])
 def test_cli_bad_input_exits_2(args, needle, tmp_path):
@@ -267,14 +262,3 @@ def test_cli_bad_input_exits_2(args, needle, tmp_path):
     lines = [ln for ln in text.splitlines() if ln.strip()]
     assert len(lines) == 1 and lines[0].startswith("error:") and needle in lines[0], text
     assert "Traceback" not in text
-
-
-def test_cli_probe_runs(smoke_runs):
-    from typer.testing import CliRunner
-
-    from harness.cli import app
-
-    res = CliRunner().invoke(app, ["probe", "--env", "tworoom", "--preset", "smoke", "--runs",
-                                   str(smoke_runs)])
-    assert res.exit_code == 0, res.output
-    assert "probes.parquet" in res.output and "decode.png" in res.output

@@ -153,17 +153,31 @@ def test_every_figure_is_written(tmp_path):
         assert fn(pd.DataFrame(), tmp_path) is None
 
 
-def test_strips_are_found_by_config_hash(tmp_path):
-    from reports import figures
+def test_strips_are_found_through_meta_json(tmp_path):
+    from reports import figures, results
 
-    strips = figures.episode_strips(RUNS, _read("table1-smoke"), tmp_path)
+    rs = results.read(RUNS / "results" / "table1-smoke")
+    strips = figures.episode_strips(rs, tmp_path)
     assert [(s["env"], s["method"]) for s in strips] == [
         ("pusht", "rwm"), ("pusht", "random"), ("tworoom", "rwm")]
     assert all(s["path"].read_bytes()[:8] == PNG for s in strips)
-    dec = figures.decode_strips(RUNS / "results" / "probes-smoke", tmp_path / "dec")
+    dec = figures.decode_strips(results.read(RUNS / "results" / "probes-smoke"), tmp_path / "d")
     assert [(e, m) for e, m, _ in dec] == [("pusht", "rwm"), ("tworoom", "rwm")]
-    assert figures.episode_strip(RUNS, "cube", "rwm", 0, "nohash", tmp_path) is None
-    assert figures.decode_strip(RUNS, "cube", "rwm", tmp_path) is None
+    assert rs.strip_of("cube-rwm-s0") is None and rs.strip_of("no-such-cell") is None
+
+
+def test_results_are_read_from_meta_json_not_folder_names(tmp_path):
+    import shutil
+
+    from reports import results
+
+    shutil.copytree(RUNS / "results" / "table3-smoke", tmp_path / "results" / "my ablation")
+    (found,) = results.find(tmp_path)
+    assert (found.experiment, found.preset, found.usable) == ("table3", "smoke", True)
+    meta = json.loads((found.path / "meta.json").read_text())
+    meta["schema_version"] = 99
+    (found.path / "meta.json").write_text(json.dumps(meta))
+    assert "schema version 99" in results.read(found.path).error
 
 
 # --- the HTML report -------------------------------------------------------------------------------
@@ -177,8 +191,8 @@ def test_report_from_fixture(built):
     assert 'id="table-table1"' in html and 'id="table-published-table1"' in html
     assert 'class="published"' in html and "not our measurements" in html
     assert "No results yet" not in html
-    for word in ("fixture00000", "cpu (fixture, 2 cores)", "goal_offset", "eval cube lewm 42",
-                 "data.resolution", "PUBLISHED"):
+    for word in ("fixture00000", "cpu (fixture, 2 cores)", "goal_offset", "eval cube lewm s42",
+                 "data.resolution", "rwm.loss_int", "PUBLISHED", "Configs that ran"):
         assert word in html, word
     for stem in ("table1-smoke", "table3-smoke", "closeloop-smoke", "probes-smoke"):
         for ext in ("md", "tex", "html"):
@@ -205,6 +219,8 @@ def test_report_survives_a_corrupt_result(tmp_path):
 
     bad = tmp_path / "runs" / "results" / "table1-quick"
     bad.mkdir(parents=True)
+    meta = json.loads((RUNS / "results" / "table1-smoke" / "meta.json").read_text())
+    (bad / "meta.json").write_text(json.dumps({**meta, "preset": "quick"}))
     (bad / "episodes.parquet").write_bytes(b"not a parquet file")
     rep = build(tmp_path / "runs", tmp_path / "out")
     assert "table1" in rep.missing
@@ -213,29 +229,24 @@ def test_report_survives_a_corrupt_result(tmp_path):
 
 
 def test_cli_report_command(tmp_path):
-    import typer
+    """The real ``harness report`` command, on an empty runs folder and on the fixture."""
+    import shutil
+
     from typer.testing import CliRunner
 
-    from harness import cli_report
+    from harness.cli import app
 
-    app = typer.Typer()
-    bench = typer.Typer()
-    app.add_typer(bench, name="bench")
-
-    def runs(p):
-        p = Path(p or tmp_path / "runs")
-        p.mkdir(parents=True, exist_ok=True)
-        return p
-
-    cli_report.register(app, bench, guarded=lambda f: f, config=None, runs=runs)
     res = CliRunner().invoke(app, ["report", "--runs", str(tmp_path / "empty")])
     assert res.exit_code == 0, res.output
     assert f"report: {tmp_path / 'empty' / 'report' / 'index.html'}" in res.output
     assert "missing (no results yet): Table 1" in res.output
     assert (tmp_path / "empty" / "report" / "index.html").exists()
-    res = CliRunner().invoke(app, ["report", "--runs", str(tmp_path / "empty"),
-                                   "--out", str(tmp_path / "elsewhere")])
+    runs = tmp_path / "fixture"
+    shutil.copytree(RUNS, runs)
+    res = CliRunner().invoke(app, ["report", "--runs", str(runs), "--out",
+                                   str(tmp_path / "elsewhere")])
     assert res.exit_code == 0 and (tmp_path / "elsewhere" / "index.html").exists()
+    assert "present: Table 1" in res.output and "missing" not in res.output
 
 
 def test_large_images_are_embedded_downscaled(tmp_path):

@@ -104,7 +104,7 @@ def test_constant_encoder_cannot_drive_l_int_down():
 def test_smoke_training_lowers_loss_and_logs_r2(smoke_model):
     import pandas as pd
 
-    from harness.runs import read_json
+    from envs.files import read_json
 
     run = smoke_model("tworoom", "rwm")
     summ = read_json(run / "summary.json")
@@ -115,14 +115,18 @@ def test_smoke_training_lowers_loss_and_logs_r2(smoke_model):
     assert loss[-3:].mean() < loss[:3].mean()
 
 
-def test_resume_continues_step_count(tmp_path, smoke_cfg, monkeypatch):
-    from harness.pipeline import load_dataset
-    from harness.runs import read_json
-    from models.lit import RWMModule
+def _train(cfg, ds, out):
     from models.train import train
 
+    return train("rwm", ds, out, model=cfg.model, section=cfg.rwm, train=cfg.train, seed=0)
+
+
+def test_resume_continues_step_count(tmp_path, smoke_cfg, smoke_dataset, monkeypatch):
+    from envs.files import read_json
+    from models.lit import RWMModule
+
     cfg = smoke_cfg("tworoom")
-    ds = load_dataset(cfg, tmp_path)
+    ds = smoke_dataset("tworoom")
     real = RWMModule.training_step
 
     def interrupted(self, batch, idx):
@@ -132,11 +136,11 @@ def test_resume_continues_step_count(tmp_path, smoke_cfg, monkeypatch):
 
     monkeypatch.setattr(RWMModule, "training_step", interrupted)
     with pytest.raises(KeyboardInterrupt):
-        train(cfg, "rwm", 0, ds, tmp_path / "run")
+        _train(cfg, ds, tmp_path / "run")
     assert (tmp_path / "run" / "checkpoints").exists()
     assert not (tmp_path / "run" / "model.ckpt").exists()
     monkeypatch.setattr(RWMModule, "training_step", real)
-    train(cfg, "rwm", 0, ds, tmp_path / "run")
+    _train(cfg, ds, tmp_path / "run")
     summ = read_json(tmp_path / "run" / "summary.json")
     assert summ["steps"] == cfg.train.max_steps
     assert read_json(tmp_path / "run" / "status.json")["state"] == "done"
@@ -144,16 +148,36 @@ def test_resume_continues_step_count(tmp_path, smoke_cfg, monkeypatch):
     assert ck["global_step"] == cfg.train.max_steps
 
 
-def test_nan_loss_is_recorded_as_failed(tmp_path, smoke_cfg):
-    from harness.config import apply_overrides
-    from harness.pipeline import load_dataset
-    from harness.runs import read_json
-    from models.train import TrainingFailed, train
+def test_nan_loss_is_recorded_as_failed(tmp_path, smoke_cfg, smoke_dataset):
+    from envs.files import read_json
+    from models.train import TrainingFailed
 
-    cfg = apply_overrides(smoke_cfg("tworoom"), ["train.lr=1e30", "train.grad_clip=0"])
-    ds = load_dataset(cfg, tmp_path)
+    cfg = smoke_cfg("tworoom", "train.lr=1e30", "train.grad_clip=0")
+    ds = smoke_dataset("tworoom")
     with pytest.raises(TrainingFailed, match="diverged|failed|non-finite"):
-        train(cfg, "rwm", 0, ds, tmp_path / "run")
+        _train(cfg, ds, tmp_path / "run")
     assert read_json(tmp_path / "run" / "status.json")["state"] == "failed"
     with pytest.raises(TrainingFailed, match="failed before"):
-        train(cfg, "rwm", 0, ds, tmp_path / "run")
+        _train(cfg, ds, tmp_path / "run")
+
+
+def test_checkpoint_stores_its_config_and_loads_without_the_harness(smoke_model):
+    """A run folder's model loads with ``models`` alone, its sections validated on load."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    run = smoke_model("tworoom", "rwm")
+    ck = torch.load(run / "model.ckpt", weights_only=False, map_location="cpu")
+    hp = ck["hyper_parameters"]
+    assert set(hp) >= {"model", "rwm", "train"} and hp["rwm"]["segment"] == 3
+    assert "sigreg_weight" not in hp["rwm"] and "lambda_enc" not in hp["model"]
+    code = ("import sys; from models.train import load_module; "
+            f"m = load_module({str(run)!r}); "
+            "print(type(m).__name__, m.cfg.segment, "
+            "sorted(k for k in sys.modules if k.split('.')[0] in ('harness', 'sweeps', "
+            "'reports')))")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         cwd=Path(__file__).parent.parent, timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.split() == ["RWMModule", "3", "[]"], res.stdout

@@ -9,7 +9,8 @@ import subprocess
 
 import pytest
 
-from sweeps.studies import LOSS_SETS, STUDIES, Range, Study, StudyError, get_study
+from harness.experiments import LOSS_SETS
+from sweeps.studies import STUDIES, Range, Study, StudyError, get_study
 
 TINY = ("eval.episodes=2", "train.max_steps=4", "train.val_every=4")
 """Smoke preset, smaller still: a model trains in about a second."""
@@ -26,11 +27,11 @@ class CheapObjective:
     def __call__(self, trial) -> float:
         p = self.study.suggest(trial)
         trial.report(float(p["plan.h"]), step=0)
-        return float(p["plan.h"]) + float(p["model.lambda_enc"])
+        return float(p["plan.h"]) + float(p["rwm.lambda_enc"])
 
 
 def _grid_study() -> Study:
-    return Study("tiny", ("tworoom",), {"plan.h": [5, 10], "model.lambda_enc": [0.0, 1.0]})
+    return Study("tiny", ("tworoom",), {"plan.h": [5, 10], "rwm.lambda_enc": [0.0, 1.0]})
 
 
 def _dead_pid() -> int:
@@ -47,10 +48,10 @@ def test_named_studies_are_valid():
         assert type(st.sampler()).__name__ == "GridSampler"
         assert type(st.pruner()).__name__ == "MedianPruner"
     assert STUDIES["h"].space["plan.h"] == [5, 10, 15, 20, 25]
-    assert 0.0 in STUDIES["loss_weights"].space["model.lambda_enc"]
+    assert 0.0 in STUDIES["loss_weights"].space["rwm.lambda_enc"]
     ls = get_study("loss_sets")
     assert ls.overrides({"loss_set": "enc+consist"}) == [
-        "model.loss_int=false", "model.loss_enc=true", "model.loss_consist=true"]
+        "rwm.loss_int=false", "rwm.loss_enc=true", "rwm.loss_consist=true"]
     assert set(ls.space["loss_set"]) == set(LOSS_SETS)
     assert get_study("seeds").train_seeds({"seed": 42}, None) == [42]
     tpe = Study("lr", ("pusht",), {"train.lr": Range(1e-4, 1e-3, log=True), "plan.h": [5, 10]})
@@ -59,14 +60,16 @@ def test_named_studies_are_valid():
 
 @pytest.mark.parametrize("space, match", [
     ({"model.nope": [1]}, "unknown search-space key 'model.nope'; valid model keys"),
+    ({"model.lambda_enc": [1.0]}, "unknown search-space key 'model.lambda_enc'"),
     ({"nope": [1]}, "unknown search-space key 'nope'"),
     ({"foo.bar": [1]}, "section must be one of"),
     ({"plan.h": []}, "empty choice list for 'plan.h'"),
     ({"plan.h": ["five"]}, "bad choice 'five' for 'plan.h': expected int"),
     ({"plan.h": [5.5]}, "expected int"),
-    ({"plan.h": [0]}, "plan.h must be >= 1"),
-    ({"model.lambda_enc": [True]}, "expected float"),
-    ({"model.loss_int": (0, 1)}, "give a list of choices, not a range"),
+    ({"plan.h": [0]}, "plan.h: input should be greater than or equal to 1"),
+    ({"model.encoder": ["cnn", "resnet"]}, "input should be 'cnn' or 'vit_tiny'"),
+    ({"rwm.lambda_enc": [True]}, "expected float"),
+    ({"rwm.loss_int": (0, 1)}, "give a list of choices, not a range"),
     ({"train.lr": (1e-3, 1e-4)}, "must be < high"),
     ({"train.lr": {1, 2}}, "expected a list of choices or a (low, high) range"),
     ({"eval.eval_seeds": [(0,)]}, "which a sweep cannot vary"),
@@ -159,7 +162,7 @@ def test_changed_definition_is_refused(tmp_path):
 
     st = _grid_study()
     run_sweep(st, preset="smoke", runs=tmp_path, objective=CheapObjective(st), n_trials=1)
-    other = Study("tiny", ("tworoom",), {"plan.h": [5, 25], "model.lambda_enc": [0.0, 1.0]})
+    other = Study("tiny", ("tworoom",), {"plan.h": [5, 25], "rwm.lambda_enc": [0.0, 1.0]})
     with pytest.raises(StudyError, match="created with another definition"):
         run_sweep(other, preset="smoke", runs=tmp_path, objective=CheapObjective(other))
 
@@ -174,7 +177,7 @@ def test_objective_in_process_reuses_the_model(tmp_path):
     res = run_sweep(st, preset="smoke", runs=tmp_path, workers=1, overrides=TINY)
     trials = res.study.get_trials()
     assert [t.state for t in trials] == [TrialState.COMPLETE] * 2
-    assert len(list((tmp_path / "models").iterdir())) == 1  # h is not in the model key
+    assert len([d for d in (tmp_path / "models").iterdir() if d.is_dir()]) == 1  # h: no retrain
     cells = [t.user_attrs["cells"][0] for t in trials]
     assert cells[0]["model"] == cells[1]["model"] and cells[0]["eval"] != cells[1]["eval"]
     assert all(0 <= t.value <= 100 and list(t.intermediate_values) == [0] for t in trials)
@@ -182,38 +185,41 @@ def test_objective_in_process_reuses_the_model(tmp_path):
 
 
 def test_ablation_plans_share_artifacts(tmp_path):
-    from sweeps.experiments import closeloop_plan, table3_plan
+    from harness.experiments import ABLATION_SEED, H_VALUES, plan
 
-    envs, cfgs, seeds, jobs = table3_plan("smoke", None, [], tmp_path)  # default: PushT
-    assert envs == ["pusht"] and seeds == [3072]
-    assert table3_plan("smoke", ["tworoom"], [], tmp_path)[0] == ["tworoom"]
-    kinds = [j.kind for j in jobs]
+    p = plan("table3", preset="smoke", runs=tmp_path)  # default: PushT
+    assert p.envs == ["pusht"] and p.seeds == [ABLATION_SEED] == [3072]
+    assert plan("table3", preset="smoke", runs=tmp_path, envs=["tworoom"]).envs == ["tworoom"]
+    kinds = [j.kind for j in p.jobs]
     assert kinds.count("collect") == 1 and kinds.count("train") == 5 == kinds.count("eval")
-    assert {j.tag for j in jobs if j.kind == "eval"} == set(LOSS_SETS)
-    assert not cfgs[("pusht", "enc+consist")].model.loss_int
-    _, _, seeds, _ = table3_plan("smoke", None, ["eval.train_seeds=0,1"], tmp_path)
-    assert seeds == [0, 1]
+    assert {c.tag for c in p.cells} == set(LOSS_SETS)
+    assert not next(c for c in p.cells if c.tag == "enc+consist").cfg.rwm.loss_int
+    assert plan("table3", preset="smoke", runs=tmp_path,
+                overrides=["eval.train_seeds=0,1"]).seeds == [0, 1]
 
-    envs, cfgs, seeds, jobs = closeloop_plan("smoke", ["tworoom"], [], tmp_path)
-    kinds = [j.kind for j in jobs]
+    p = plan("closeloop", preset="smoke", runs=tmp_path, envs=["tworoom"])
+    kinds = [j.kind for j in p.jobs]
     assert kinds.count("collect") == 1 and kinds.count("train") == 1 and kinds.count("eval") == 5
-    train = next(j for j in jobs if j.kind == "train")
-    assert all(j.deps == (train.key,) for j in jobs if j.kind == "eval")
+    assert sorted(c.cfg.plan.h for c in p.cells) == list(H_VALUES)
+    train = next(j for j in p.jobs if j.kind == "train")
+    assert all(train.folder in j.deps for j in p.jobs if j.kind == "eval")
 
 
 def test_closeloop_smoke_trains_once(tmp_path):
     import pandas as pd
 
-    from harness.runs import read_json
-    from sweeps.experiments import run_closeloop
+    from envs.files import read_json
+    from harness.experiments import plan, run
 
-    out = run_closeloop(preset="smoke", envs=["tworoom"], runs=tmp_path, overrides=list(TINY),
-                        workers=1)
+    p = plan("closeloop", preset="smoke", runs=tmp_path, envs=["tworoom"], overrides=TINY)
+    out = run(p, tmp_path, workers=1)
     df = pd.read_parquet(out / "episodes.parquet")
-    assert out == tmp_path / "results" / "closeloop-smoke"
+    assert out.parent == tmp_path / "results" and out.name.startswith("closeloop-smoke-")
     assert sorted(df.h.unique()) == [5, 10, 15, 20, 25]
     assert set(df.tag) == {"h5", "h10", "h15", "h20", "h25"}
     assert set(df.train_seed) == {3072} and len(df) == 5 * 2
-    models = list((tmp_path / "models").iterdir())
+    models = [d for d in (tmp_path / "models").iterdir() if d.is_dir()]
     assert len(models) == 1 and "-s3072-" in models[0].name
-    assert read_json(out / "meta.json")["failures"] == {}
+    meta = read_json(out / "meta.json")
+    assert meta["failures"] == {} and meta["protocol"]["plan.h"] == [5, 10, 15, 20, 25]
+    assert meta["cells"]["tworoom-rwm-s3072-h10"]["config"]["plan"]["h"] == 10

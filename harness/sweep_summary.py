@@ -1,13 +1,6 @@
-"""``harness sweep``: run or continue an Optuna study over the harness pipeline (sweeps/)."""
+"""What ``harness sweep`` prints: the best trial and a table of every trial."""
 
 from __future__ import annotations
-
-from pathlib import Path
-from typing import Annotated
-
-import typer
-
-from harness.config import DEFAULT_PRESET, PRESETS
 
 
 def _fmt(v) -> str:
@@ -67,49 +60,3 @@ def print_summary(res) -> None:
               f"{res.definition.method}); storage {redact(res.storage)}; trials table "
               f"{res.folder / 'trials.csv'}; {res.wall_s} s", highlight=False)
     con.print(f"watch: {dashboard_command(res.storage)}", highlight=False)
-
-
-def register(app: typer.Typer, bench_app: typer.Typer, *, guarded, config, runs) -> None:
-    @app.command("sweep")
-    @guarded
-    def sweep(
-        study: Annotated[str, typer.Option("--study", help="Study name (see --list).")] = "default",
-        preset: Annotated[str, typer.Option("--preset", help=f"One of {', '.join(PRESETS)}.")]
-        = DEFAULT_PRESET,
-        n_trials: Annotated[int | None, typer.Option(
-            "--n-trials", help="Total COMPLETE+PRUNED trials wanted (default: the grid size, "
-                               "or 20 for a TPE study). Trials already in storage count.")] = None,
-        storage: Annotated[str | None, typer.Option(
-            "--storage", help="RDB URL (postgresql://, mysql://, sqlite:///) shared by workers "
-                              "on many machines, or a journal file path (default: "
-                              "<runs>/sweeps/<study>-<preset>/journal.log).")] = None,
-        workers: Annotated[int, typer.Option(
-            "--workers", help="Worker processes on this machine (one torch thread each).")] = 2,
-        env: Annotated[list[str] | None, typer.Option(
-            "--env", help="Envs of the objective (default: the study's).")] = None,
-        set_: Annotated[list[str] | None, typer.Option(
-            "--set", help="Config override for every trial (repeatable).")] = None,
-        runs_dir: Annotated[Path | None, typer.Option(
-            "--runs", help="Root of all artifacts (default $HARNESS_RUNS, else runs/).")] = None,
-        list_: Annotated[bool, typer.Option("--list", help="List the studies and exit.")]
-        = False,
-    ):
-        """Run an Optuna study over the pipeline; rerunning the same command continues it."""
-        from harness.cli import UsageError
-        from sweeps.studies import STUDIES, get_study
-        from sweeps.worker import run_sweep
-
-        if list_:
-            for s in STUDIES.values():
-                space = "; ".join(f"{k} in {v}" for k, v in s.space.items())
-                kind = f"grid of {s.grid_size}" if s.is_grid else "TPE"
-                typer.echo(f"{s.name}: {s.description} [{kind}; envs {', '.join(s.envs)}; "
-                           f"{space}]")
-            return
-        if preset not in PRESETS:
-            raise UsageError(f"unknown preset {preset!r}; choose from {', '.join(PRESETS)}")
-        get_study(study)  # unknown or bad study: one line, exit 2
-        res = run_sweep(study, preset=preset, n_trials=n_trials, storage=storage,
-                        workers=workers, runs=runs(runs_dir), envs=env,
-                        overrides=list(set_ or []))
-        print_summary(res)

@@ -1,0 +1,163 @@
+"""Stage jobs with dependencies, run in dependency order (collect -> train -> eval or probe).
+
+A job is one stage building one artifact folder; jobs that build the same folder (the dataset of
+several tags, the model that five closed-loop intervals evaluate) are merged, so no artifact is
+built twice. :func:`run_jobs` starts a job only when its inputs are complete, skips complete
+artifacts, and records a failed job (and the jobs that depend on it) instead of stopping the
+others. With ``workers >= 1`` jobs run in a pool of spawned processes with one torch thread each
+(two 1-thread processes share a 2-core machine better than one 2-thread process); with
+``workers=0`` they run here, one after the other (the single-cell commands and the sweeps).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import dataclass
+from multiprocessing import get_context
+from pathlib import Path
+
+from harness.config import Config, from_dict, to_dict
+from harness.progress import Bar, console
+from harness.runs import dataset_dir, eval_dir, model_dir, probe_dir
+from harness.stages import is_done, run_stage
+
+
+@dataclass(frozen=True)
+class Job:
+    kind: str  # collect | train | eval | probe
+    cfg: Config
+    folder: Path
+    """The artifact it builds (its identity)."""
+    method: str = ""
+    seed: int = 0
+    deps: tuple[Path, ...] = ()
+    """The artifact folders it reads."""
+
+    def label(self) -> str:
+        if self.kind == "collect":
+            return f"collect {self.cfg.env}"
+        return f"{self.kind} {self.cfg.env} {self.method} s{self.seed}"
+
+
+def cell_jobs(cfg: Config, method: str, seed: int, runs: Path, final: str) -> list[Job]:
+    """The jobs that build one cell's ``final`` artifact (collect, train, eval or probe) and its
+    inputs, in dependency order. A reference row (random, noop) needs only the dataset."""
+    from models.methods import METHODS
+
+    data = Job("collect", cfg, dataset_dir(cfg, runs))
+    if final == "collect":
+        return [data]
+    if method not in METHODS:  # a reference row: evaluated, never trained
+        if final != "eval":
+            raise ValueError(f"{method} has no {final} stage (it is not trained)")
+        return [data, Job("eval", cfg, eval_dir(cfg, method, seed, runs), method, seed,
+                          (data.folder,))]
+    jobs = [data]
+    deps = [data.folder]
+    trains_on = METHODS[method].trains_on
+    if trains_on:
+        jobs += cell_jobs(cfg, trains_on, seed, runs, "train")[1:]
+        deps.append(jobs[-1].folder)
+    train = Job("train", cfg, model_dir(cfg, method, seed, runs), method, seed, tuple(deps))
+    jobs.append(train)
+    if final == "train":
+        return jobs
+    folder = {"eval": eval_dir, "probe": probe_dir}[final](cfg, method, seed, runs)
+    return jobs + [Job(final, cfg, folder, method, seed, (data.folder, train.folder))]
+
+
+def merge(jobs: list[Job]) -> list[Job]:
+    """One job per artifact folder (the first), order kept."""
+    seen: dict[Path, Job] = {}
+    for j in jobs:
+        seen.setdefault(j.folder, j)
+    return list(seen.values())
+
+
+def _run_job(kind: str, cfg_dict: dict, method: str, seed: int, runs: str) -> float:
+    """Worker entry point (a fresh spawned process, one torch thread)."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    import torch
+
+    torch.set_num_threads(1)
+    from harness.logs import quiet_libraries
+
+    quiet_libraries()
+    t0 = time.perf_counter()
+    run_stage(kind, from_dict(cfg_dict), method, seed, Path(runs))
+    return time.perf_counter() - t0
+
+
+def _error(e: BaseException) -> str:
+    return f"{type(e).__name__}: {e}"
+
+
+def run_jobs(jobs: list[Job], runs: Path, workers: int = 0, title: str = "jobs"
+             ) -> dict[str, str]:
+    """Run ``jobs`` (merged) in dependency order; return the failures, job label -> reason."""
+    jobs = merge(jobs)
+    todo = [j for j in jobs if not is_done(j.kind, j.folder)]
+    done = {j.folder for j in jobs} - {j.folder for j in todo}
+    failed: dict[Path, str] = {}
+    labels = {j.folder: j.label() for j in jobs}
+    if workers <= 0:
+        for j in todo:
+            if any(d in failed for d in j.deps):
+                failed[j.folder] = "dependency failed"
+                continue
+            try:
+                run_stage(j.kind, j.cfg, j.method, j.seed, Path(runs))
+            except Exception as e:  # recorded per job; the caller reports it
+                failed[j.folder] = _error(e)
+        return {labels[f]: msg for f, msg in failed.items()}
+    ctx = get_context("spawn")
+    running: dict = {}
+    with Bar(title, len(todo)) as bar, ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+        finished = 0
+        while todo or running:
+            for j in [j for j in todo if any(d in failed for d in j.deps)]:
+                failed[j.folder] = "dependency failed"
+                todo.remove(j)
+                finished += 1
+            for j in [j for j in todo if all(d in done for d in j.deps)]:
+                if len(running) >= workers:
+                    break
+                fut = pool.submit(_run_job, j.kind, to_dict(j.cfg), j.method, j.seed,
+                                  str(runs))
+                running[fut] = j
+                todo.remove(j)
+            if not running:
+                for j in todo:  # nothing runnable: a dependency outside the job list
+                    failed[j.folder] = "unmet dependency"
+                break
+            bar.update(finished, info=", ".join(j.label() for j in running.values()))
+            complete, _ = wait(list(running), return_when=FIRST_COMPLETED)
+            for fut in complete:
+                j = running.pop(fut)
+                finished += 1
+                try:
+                    fut.result()
+                    done.add(j.folder)
+                except KeyboardInterrupt:
+                    raise
+                except Exception as e:  # recorded per cell; the table marks it
+                    failed[j.folder] = _error(e)
+                    console.print(f"[red]failed[/red] {j.label()}: {e}")
+            bar.update(finished, info=", ".join(j.label() for j in running.values()))
+    return {labels[f]: msg for f, msg in failed.items()}
+
+
+class StageFailed(RuntimeError):
+    """A cell run in-process could not be built; the message lists the failed jobs."""
+
+
+def build(cfg: Config, method: str, seed: int, runs: Path, final: str) -> Path:
+    """Build one cell's ``final`` artifact and its inputs in this process; return its folder.
+    Raises :class:`StageFailed` naming what failed."""
+    jobs = cell_jobs(cfg, method, seed, runs, final)
+    failures = run_jobs(jobs, runs, workers=0)
+    if failures:
+        raise StageFailed("; ".join(f"{k}: {v}" for k, v in failures.items()))
+    return jobs[-1].folder

@@ -1,0 +1,223 @@
+"""The stages as plain functions of a frozen config, each producing one artifact and doing one
+thing: ``collect`` a dataset, ``train`` a model on a dataset, ``evaluate`` a trained model (or a
+reference row) on a dataset, ``probe`` a trained encoder on a dataset.
+
+A stage never builds its inputs: it raises :class:`MissingInput` when one is missing (the
+scheduler, ``harness.scheduler``, runs the stages of a cell in order). A complete artifact is
+returned at once; otherwise the stage takes the artifact's lock, checks again (another process
+may have finished it meanwhile) and builds it. Evaluation and probes run on the device the model
+trained on, when this machine has it; provenance records the device that ran the stage.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from envs.files import read_json, write_json, write_parquet
+from harness.config import Config, stable_hash
+from harness.progress import Bar
+from harness.runs import (
+    artifact_lock,
+    dataset_dir,
+    eval_dir,
+    eval_key,
+    features_path,
+    model_dir,
+    probe_dir,
+    provenance,
+)
+
+STAGES = ("collect", "train", "eval", "probe")
+
+
+class MissingInput(RuntimeError):
+    """A stage's input artifact does not exist yet."""
+
+
+def is_done(kind: str, folder: Path) -> bool:
+    """Is the artifact of a ``kind`` stage at ``folder`` complete?"""
+    folder = Path(folder)
+    if kind == "collect":
+        return (folder / "manifest.json").exists()
+    if kind == "train":
+        return (folder / "model.ckpt").exists()
+    return read_json(folder / "status.json", {}).get("state") == "done"
+
+
+def open_dataset(cfg: Config, runs: Path, verify: bool = True):
+    """The collected dataset of ``cfg`` (memory-mapped); MissingInput if it is not collected."""
+    from envs import ENVS
+    from envs.dataset import TrajectoryDataset
+
+    path = dataset_dir(cfg, runs)
+    if not is_done("collect", path):
+        raise MissingInput(f"no dataset for {cfg.env} at {path}; collect it first "
+                           f"(harness collect --env {cfg.env})")
+    return TrajectoryDataset(path, env_id=ENVS[cfg.env], verify=verify)
+
+
+def finished_model(cfg: Config, method: str, seed: int, runs: Path) -> Path:
+    """The run folder of a trained model; MissingInput if it has not finished training."""
+    path = model_dir(cfg, method, seed, runs)
+    if not is_done("train", path):
+        raise MissingInput(f"no trained {method} model (seed {seed}) for {cfg.env} at {path}; "
+                           f"train it first (harness train --env {cfg.env} --method {method})")
+    return path
+
+
+# --- the stages --------------------------------------------------------------------------------
+def collect(cfg: Config, runs: Path) -> Path:
+    """Collect the dataset of ``cfg`` unless a complete one exists; return its folder."""
+    from envs.collect import collect as collect_dataset
+
+    out = dataset_dir(cfg, runs)
+    if is_done("collect", out):
+        return out
+    with artifact_lock(out):
+        if not is_done("collect", out):
+            d = cfg.data
+            with Bar(f"collect {cfg.env}", -(-d.episodes // d.episodes_per_shard)) as bar:
+                collect_dataset(cfg.env, d, out, progress=lambda done, total: bar.update(
+                    done, total, info="shards"))
+    return out
+
+
+def train(cfg: Config, method: str, seed: int, runs: Path) -> Path:
+    """Train ``method`` (seed ``seed``) on the dataset of ``cfg`` unless a finished run exists;
+    return the run folder. A method that trains on another model (GC-IDM on LeWM) needs that
+    model finished."""
+    from models.methods import method as spec_of
+    from models.train import train as train_model
+
+    spec = spec_of(method)
+    out = model_dir(cfg, method, seed, runs)
+    if is_done("train", out):
+        return out
+    ds = open_dataset(cfg, runs)
+    trains_on = finished_model(cfg, spec.trains_on, seed, runs) if spec.trains_on else None
+    with artifact_lock(out):
+        train_model(method, ds, out, model=cfg.model, section=getattr(cfg, spec.section),
+                    train=cfg.train, seed=seed, trains_on=trains_on)
+    return out
+
+
+def evaluate(cfg: Config, method: str, seed: int, runs: Path) -> Path:
+    """Evaluate one (env, method, training seed) cell over all eval seeds; return the folder
+    holding ``episodes.parquet``. Each eval seed is written as it finishes (resumable)."""
+    import pandas as pd
+
+    from harness.evaluate import run_episodes, sample_starts, write_strip
+    from models.methods import METHODS, load
+    from models.planners import reference_planner
+    from models.train import device_label, load_module, run_device
+
+    out = eval_dir(cfg, method, seed, runs)
+    if is_done("eval", out):
+        return out
+    ds = open_dataset(cfg, runs, verify=False)
+    if method in METHODS:
+        run = finished_model(cfg, method, seed, runs)
+        device = run_device(run)
+        module = load_module(run, device)
+
+        def planner_for(eval_seed: int):
+            return load(METHODS[method].planner)(module, cfg.plan, seed=eval_seed,
+                                                 device=device)
+    else:
+        device = "cpu"
+
+        def planner_for(eval_seed: int):
+            return reference_planner(method, frame_skip=cfg.model.frame_skip, seed=eval_seed)
+    with artifact_lock(out):
+        if is_done("eval", out):
+            return out
+        ev = cfg.eval
+        episodes = None
+        if ev.start_split == "heldout":  # the episodes the DataModule kept out of training
+            _, episodes = ds.episode_split(cfg.train.heldout_frac, seed=0)
+        h = stable_hash(eval_key(cfg, method, seed))
+        write_json(out / "config.json", {"method": method, "seed": seed,
+                                         "config": cfg.model_dump(mode="json"), "eval_hash": h})
+        prov = provenance(h, device_label(device))
+        parts = []
+        for es in ev.eval_seeds:
+            part = out / f"seed{es}.parquet"
+            if part.exists():
+                parts.append(pd.read_parquet(part))
+                continue
+            planner = planner_for(es)
+            starts = sample_starts(ds, ev, es, episodes)
+            goals = starts + ev.goal_offset
+            first = es == ev.eval_seeds[0]
+            with Bar(f"eval {cfg.env} {method} s{seed} e{es}", len(starts)) as bar:
+                res = run_episodes(cfg.env, planner, ds.state[starts], ds.state[goals],
+                                   resolution=ds.resolution, budget=ev.budget,
+                                   goal_offset=ev.goal_offset, num_envs=ev.num_envs,
+                                   keep_frames=ev.strips if first else 0,
+                                   progress=lambda d: bar.update(d))
+            if first:
+                kept = [r for r in res if r.frames is not None]
+                write_strip(out / "strip.png", [r.frames for r in kept],
+                            [r.success for r in kept])
+            df = pd.DataFrame({
+                "env": cfg.env, "method": method, "train_seed": seed, "eval_seed": es,
+                "episode": np.arange(len(res)), "start_row": starts,
+                "success": [r.success for r in res],
+                "steps_to_success": [r.steps_to_success for r in res],
+                "final_distance": [r.final_distance for r in res], "hard": [r.hard for r in res],
+                "wall_s": [r.wall_s for r in res], "preset": cfg.preset, "h": cfg.plan.h,
+                "goal_offset": ev.goal_offset, "budget": ev.budget,
+                "start_split": ev.start_split, **prov,
+            })
+            write_parquet(df, part)
+            parts.append(df)
+        full = pd.concat(parts, ignore_index=True)
+        write_parquet(full, out / "episodes.parquet")
+        write_json(out / "status.json", {"state": "done", "episodes": len(full),
+                                         "sr": float(full.success.mean())})
+    return out
+
+
+def probe(cfg: Config, method: str, seed: int, runs: Path) -> Path:
+    """Probe the frozen encoder of a trained model on its dataset; return the folder holding
+    ``probes.parquet`` and ``decode.png``."""
+    from models.train import device_label, run_device
+    from probes.run import probe as probe_model
+
+    out = probe_dir(cfg, method, seed, runs)
+    if is_done("probe", out):
+        return out
+    ds = open_dataset(cfg, runs, verify=False)
+    run = finished_model(cfg, method, seed, runs)
+    device = run_device(run)
+    with artifact_lock(out):
+        if is_done("probe", out):
+            return out
+        with Bar(f"encode {cfg.env} {method} s{seed}", len(ds)) as bar:
+            df = probe_model(cfg.probe, run, ds, out, seed=seed,
+                             features=features_path(cfg, method, seed, runs), device=device,
+                             progress=lambda done, total: bar.update(done, total, "frames"))
+        for i, (col, val) in enumerate((("env", cfg.env), ("method", method),
+                                        ("train_seed", seed))):
+            df.insert(i, col, val)
+        df["preset"] = cfg.preset
+        for k, v in provenance(out.name.rsplit("-", 1)[-1], device_label(device)).items():
+            df[k] = v
+        write_parquet(df, out / "probes.parquet")
+        write_json(out / "status.json", {"state": "done", "rows": len(df)})
+    return out
+
+
+def run_stage(kind: str, cfg: Config, method: str, seed: int, runs: Path) -> Path:
+    """Run one stage by name (the scheduler's entry point)."""
+    if kind == "collect":
+        return collect(cfg, runs)
+    if kind == "train":
+        return train(cfg, method, seed, runs)
+    if kind == "eval":
+        return evaluate(cfg, method, seed, runs)
+    if kind == "probe":
+        return probe(cfg, method, seed, runs)
+    raise ValueError(f"unknown stage {kind!r}; choose from {', '.join(STAGES)}")

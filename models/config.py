@@ -1,0 +1,158 @@
+"""The config sections of ``models``: one shared by every learned method (``model``), one per
+method (``rwm``, ``lewm``, ``gcidm``), optimisation (``train``) and planning (``plan``).
+
+A checkpoint stores the sections its module was built from as plain dicts and validates them
+with these classes when it is loaded (``models.train.load_module``), without the harness.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field, model_validator
+
+from envs.config import Section
+
+
+class ModelConfig(Section):
+    """The encoder and the model-step grid, shared by every learned method."""
+
+    encoder: Literal["cnn", "vit_tiny"] = "cnn"
+    """Encoder architecture: ``cnn`` (GroupNorm CNN for 64 px) or ``vit_tiny`` (ViT-Tiny/14;
+    the resolution must be a multiple of 14)."""
+    latent_dim: int = Field(32, ge=1)
+    """Output dimension of the encoder (the latent z)."""
+    cnn_width: int = Field(16, ge=4)
+    """Channels of the first CNN layer (doubling per layer, 4 layers: 16-32-64-128)."""
+    latent_norm: Literal["batchnorm", "layernorm", "none"] = "batchnorm"
+    """Normalisation of z: ``batchnorm`` (per-dimension standardisation, affine off; keeps
+    L_consist from being satisfied by shrinking z and commutes with interpolation),
+    ``layernorm`` (per-sample, no affine) or ``none``. LeWM and GC-IDM ignore it (LeWM's
+    projector and SIGReg take its place)."""
+    frame_skip: int = Field(5, ge=1)
+    """Env steps per model step; the action of a model step is the block of frame_skip actions."""
+    history: int = Field(3, ge=1)
+    """Observation history k: the IDM sees z_{i-k+1..i} and z_{i+1}; LeWM's predictor context."""
+
+
+class RWMConfig(Section):
+    """The RWM objective: IDM on constructed latent paths (paper section 3.3)."""
+
+    idm_hidden: int = Field(256, ge=1)
+    """Hidden width of the 3-layer IDM MLP."""
+    segment: int = Field(5, ge=2)
+    """Segment length u - t in model steps for the constructed path."""
+    loss_int: bool = True
+    """Use L_int: IDM on neighbouring constructed points (the paper's main term)."""
+    loss_enc: bool = True
+    """Use L_enc: IDM on neighbouring encoded points."""
+    loss_consist: bool = True
+    """Use L_consist: |z~_i - z_i|^2 on the interior points."""
+    lambda_enc: float = Field(1.0, ge=0)
+    """Weight of L_enc (not given in the paper; a sweep dimension)."""
+    lambda_consist: float = Field(1.0, ge=0)
+    """Weight of L_consist (not given in the paper; a sweep dimension)."""
+    consist_stopgrad: Literal["none", "encoded", "constructed"] = "none"
+    """Gradient stopping in L_consist: ``none`` (both sides), ``encoded`` (stop-grad on z_i, so
+    only the endpoints move) or ``constructed`` (stop-grad on z~_i). The paper is silent; ``none``
+    is the literal reading of its loss."""
+
+    @model_validator(mode="after")
+    def _one_loss(self):
+        if not (self.loss_int or self.loss_enc or self.loss_consist):
+            raise ValueError("at least one RWM loss term must be on (rwm.loss_int, rwm.loss_enc, "
+                             "rwm.loss_consist)")
+        return self
+
+
+class LeWMConfig(Section):
+    """The LeWM baseline (PROTOCOL.md: LeWM's yaml): predictor, projector and SIGReg."""
+
+    segment: int = Field(5, ge=1)
+    """Model steps of a training sample; the predictor is trained on every window of
+    ``model.history`` embeddings inside it."""
+    pred_layers: int = Field(2, ge=1)
+    """Predictor: causal transformer blocks (LeWM: 6)."""
+    pred_heads: int = Field(4, ge=1)
+    """Predictor: attention heads (LeWM: 16)."""
+    pred_dim_head: int = Field(16, ge=1)
+    """Predictor: dimension per head (LeWM: 64)."""
+    pred_mlp: int = Field(256, ge=1)
+    """Predictor: MLP width (LeWM: 2048)."""
+    pred_dropout: float = Field(0.1, ge=0, lt=1)
+    """Predictor: dropout."""
+    proj_hidden: int = Field(256, ge=1)
+    """Projector hidden width (LeWM: 2048)."""
+    sigreg_weight: float = Field(0.09, ge=0)
+    """Weight of SIGReg in the LeWM loss."""
+    sigreg_dirs: int = Field(1024, ge=1)
+    """SIGReg random projection directions."""
+
+
+class GCIDMConfig(Section):
+    """The GC-IDM baseline: a goal-conditioned IDM on frozen LeWM embeddings."""
+
+    gcidm_hidden: int = Field(256, ge=1)
+    """MLP hidden width."""
+    gcidm_max_horizon: int = Field(10, ge=1)
+    """Largest remaining horizon (model steps) between state and goal; training samples are
+    segments of this many model steps."""
+
+    @property
+    def segment(self) -> int:
+        """Model steps of a training sample."""
+        return self.gcidm_max_horizon
+
+
+class TrainConfig(Section):
+    """Optimisation (the paper's Table 4 for the paper preset)."""
+
+    max_steps: int = Field(1500, ge=1)
+    """Optimiser steps (ignored when epochs > 0)."""
+    epochs: int = Field(0, ge=0)
+    """If > 0, train for this many epochs and ignore max_steps."""
+    batch_size: int = Field(128, ge=2)
+    """Segments per batch."""
+    lr: float = Field(5e-4, gt=0)
+    """AdamW learning rate (paper: 5e-4, Reacher 5e-5)."""
+    weight_decay: float = Field(1e-3, ge=0)
+    """AdamW weight decay."""
+    warmup_frac: float = Field(0.05, ge=0, le=1)
+    """Fraction of the steps with linear warmup before the cosine decay."""
+    grad_clip: float = Field(1.0, ge=0)
+    """Gradient-norm clipping (0: off)."""
+    precision: Literal["bf16-mixed", "16-mixed", "32-true", "bf16-true", "64-true"] = \
+        "bf16-mixed"
+    """Lightning precision (bf16 autocast on CPU and GPU)."""
+    val_frac: float = Field(0.1, gt=0, lt=1)
+    """Sample-level validation split."""
+    heldout_frac: float = Field(0.0, ge=0, lt=1)
+    """Fraction of episodes held out of training entirely (episode-level, seed 0), so that
+    ``eval.start_split=heldout`` can start episodes from data the model never saw."""
+    val_every: int = Field(250, ge=1)
+    """Validate (and checkpoint) every this many optimiser steps."""
+    num_workers: int = Field(1, ge=0)
+    """DataLoader worker processes."""
+    threads: int = Field(0, ge=0)
+    """torch threads for training (0: leave torch's default)."""
+
+
+class PlanConfig(Section):
+    """Planning at evaluation time (each method reads only its own fields)."""
+
+    h: int = Field(5, ge=1)
+    """RWM: closed-loop interval, env steps executed between two replans (paper default 5)."""
+    horizon: int = Field(0, ge=0)
+    """RWM: path length H in model steps. 0: the paper's shrinking horizon, H = max(1, model
+    steps remaining to the goal's time index); > 0: a fixed H at every replan."""
+    cem_samples: int = Field(300, ge=1)
+    """LeWM: CEM samples per iteration."""
+    cem_iters: int = Field(30, ge=1)
+    """LeWM: CEM iterations."""
+    cem_topk: int = Field(30, ge=1)
+    """LeWM: CEM elites."""
+    cem_horizon: int = Field(5, ge=1)
+    """LeWM: CEM horizon in model steps."""
+    cem_receding: int = Field(5, ge=1)
+    """LeWM: model steps of each CEM plan executed before replanning (5 blocks = 25 env
+    steps)."""

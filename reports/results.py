@@ -1,0 +1,96 @@
+"""Reading result folders: the only way ``reports`` learns what ran.
+
+A results folder (written by ``harness run``, ``harness eval`` and ``harness probe``) holds its
+rows (``meta["rows"]``: ``episodes.parquet`` or ``probes.parquet``), ``strips/`` and
+``meta.json``: ``schema_version``, ``experiment``, ``preset``, ``envs``, ``methods``, ``seeds``,
+``tags``, ``overrides``, ``protocol``, ``cells`` (cell id -> env, method, seed, tag, artifact,
+strip path relative to the folder, resolved config), ``failures``, ``wall_s``. Nothing here
+parses folder names or knows how the harness names its artifacts.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pandas as pd
+
+SCHEMA_VERSION = 1
+"""The ``meta.json`` schema this reader understands."""
+PRESET_ORDER = ("paper", "quick", "smoke")
+
+
+@dataclass
+class ResultSet:
+    """One results folder: its meta.json and its rows."""
+
+    path: Path
+    meta: dict = field(default_factory=dict)
+    df: pd.DataFrame | None = None
+    error: str = ""
+
+    @property
+    def name(self) -> str:
+        return self.path.name
+
+    @property
+    def experiment(self) -> str:
+        return str(self.meta.get("experiment", "?"))
+
+    @property
+    def preset(self) -> str:
+        return str(self.meta.get("preset", "?"))
+
+    @property
+    def usable(self) -> bool:
+        return self.df is not None and len(self.df) > 0
+
+    @property
+    def cells(self) -> dict[str, dict]:
+        return self.meta.get("cells") or {}
+
+    def strip_of(self, cell: str) -> Path | None:
+        """The strip image of a cell, if it has one."""
+        rel = self.cells.get(cell, {}).get("strip")
+        return self.path / rel if rel else None
+
+
+def read(folder: Path) -> ResultSet:
+    """A results folder; a missing, unreadable or foreign meta.json or rows file is recorded in
+    ``error`` rather than raised."""
+    rs = ResultSet(Path(folder))
+    try:
+        rs.meta = json.loads((rs.path / "meta.json").read_text())
+    except FileNotFoundError:
+        rs.error = "no meta.json"
+        return rs
+    except (OSError, json.JSONDecodeError) as e:
+        rs.error = f"meta.json unreadable: {e}"
+        return rs
+    if rs.meta.get("schema_version") != SCHEMA_VERSION:
+        rs.error = (f"meta.json schema version {rs.meta.get('schema_version')!r}; this report "
+                    f"reads version {SCHEMA_VERSION}")
+        return rs
+    rows = rs.path / str(rs.meta.get("rows", "episodes.parquet"))
+    if rows.exists():
+        try:
+            rs.df = pd.read_parquet(rows)
+        except Exception as e:  # a corrupt file is reported, not raised
+            rs.error = f"{rows.name} unreadable: {type(e).__name__}: {e}"
+    return rs
+
+
+def _rank(rs: ResultSet) -> tuple:
+    p = rs.preset
+    return (PRESET_ORDER.index(p) if p in PRESET_ORDER else len(PRESET_ORDER), p, rs.name)
+
+
+def find(runs: Path) -> list[ResultSet]:
+    """Every results folder of a runs folder, best preset first (paper, quick, smoke, others),
+    the full experiment before its restricted runs."""
+    root = Path(runs) / "results"
+    if not root.is_dir():
+        return []
+    found = [read(d) for d in sorted(root.iterdir()) if d.is_dir()]
+    return sorted(found, key=_rank)
