@@ -263,7 +263,7 @@ def sweep_cmd(
     list_: Annotated[bool, typer.Option("--list", help="List the studies and exit.")] = False,
 ):
     """Run an Optuna study over the pipeline; rerunning the same command continues it."""
-    from harness.sweep_summary import print_summary
+    from harness.cli_sweep import print_summary
     from sweeps.studies import STUDIES, get_study
     from sweeps.worker import run_sweep
 

@@ -18,6 +18,7 @@ import typing
 from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, Field, field_validator, model_validator
+from pydantic.fields import FieldInfo
 
 from envs.config import ConfigError, DataConfig, Section, parse
 from models.config import (
@@ -31,7 +32,8 @@ from models.config import (
 from probes.config import ProbeConfig
 
 __all__ = ["ConfigError", "Config", "EvalConfig", "PRESETS", "DEFAULT_PRESET", "SECTIONS",
-           "make_config", "apply_overrides", "from_dict", "to_dict", "stable_hash", "describe"]
+           "make_config", "apply_overrides", "field_info", "from_dict", "to_dict", "stable_hash",
+           "describe"]
 
 Preset = Literal["smoke", "quick", "paper"]
 PRESETS: tuple[str, ...] = typing.get_args(Preset)
@@ -180,6 +182,21 @@ def _section_class(section: str) -> type[BaseModel]:
     return Config.model_fields[section].annotation
 
 
+def field_info(key: str) -> FieldInfo:
+    """The schema field of a ``section.field`` key; a ConfigError names the valid ones."""
+    if "." not in key:
+        raise ConfigError(f"bad key {key!r}: expected section.field with section in "
+                          f"{', '.join(SECTIONS)}")
+    section, name = key.split(".", 1)
+    if section not in SECTIONS:
+        raise ConfigError(f"unknown config section {section!r}; choose from "
+                          f"{', '.join(SECTIONS)}")
+    fields = _section_class(section).model_fields
+    if name not in fields:
+        raise ConfigError(f"unknown key {key!r}; valid {section} keys: {', '.join(fields)}")
+    return fields[name]
+
+
 def _raw(value: str, annotation: Any) -> Any:
     """A ``--set`` string as pydantic input: tuples from ``0,1`` or ``(0, 1)``, else the string
     itself (pydantic coerces it as it would a JSON value)."""
@@ -204,17 +221,9 @@ def apply_overrides(cfg: Config, overrides: list[str] | tuple[str, ...]) -> Conf
         if "=" not in item:
             raise ConfigError(f"bad override {item!r}: expected section.field=value")
         key, value = (s.strip() for s in item.split("=", 1))
-        if "." not in key:
-            raise ConfigError(f"bad override key {key!r}: expected section.field with section "
-                              f"in {', '.join(SECTIONS)}")
+        annotation = field_info(key).annotation
         section, name = key.split(".", 1)
-        if section not in SECTIONS:
-            raise ConfigError(f"unknown config section {section!r}; choose from "
-                              f"{', '.join(SECTIONS)}")
-        fields = _section_class(section).model_fields
-        if name not in fields:
-            raise ConfigError(f"unknown key {key!r}; valid {section} keys: {', '.join(fields)}")
-        d[section][name] = _raw(value, fields[name].annotation)
+        d[section][name] = _raw(value, annotation)
     return parse(Config, d)
 
 

@@ -245,39 +245,31 @@ def _strip_caption(s: dict, what: str = "") -> str:
             "success, red: failure), then the goal (blue)")
 
 
-def section_table1(rs: ResultSet, out: Path) -> dict:
+SR_SECTIONS = {
+    # experiment: (figure builder, figure file suffix, caption, strips by, strip key label)
+    "table1": (figures.table1_figure, "sr", "Success rate per env, ours (bars, ± std across "
+               "training seeds) with the published values (ticks).", None, ""),
+    "table3": (figures.table3_figure, "sr", "SR by loss set: ours (± std across training "
+               "seeds) beside the published values.", "tag", "loss set"),
+    "closeloop": (figures.closeloop_figure, "h", "SR against h per env and macro (bands: ± std "
+                  "across training seeds); stars: the paper's macro SR at h=5 and h=25.", "h",
+                  "h"),
+}
+"""The evaluation experiments with a figure of their own; others get the table only."""
+
+
+def section_sr(rs: ResultSet, out: Path) -> dict:
+    """An evaluation experiment: its tables, its figure and one episode strip per cell kind."""
     sec = _section_common(rs)
-    df = rs.df
-    sec["tables"].append(_write_table(tables.table1_spec(df), rs.name, out))
-    sec["figures"].append(_fig(figures.table1_figure(df, out, name=f"{rs.name}-sr.png"),
-                               "Success rate per env, ours (bars, ± std across training seeds) "
-                               "with the published values (ticks).", out))
-    for s in figures.episode_strips(rs, out, prefix=f"{rs.name}-strip"):
-        sec["strips"].append(_fig(s["path"], _strip_caption(s), out))
-    return sec
-
-
-def section_table3(rs: ResultSet, out: Path) -> dict:
-    sec = _section_common(rs)
-    df = rs.df
-    sec["tables"].append(_write_table(tables.table3_spec(df), rs.name, out))
-    sec["figures"].append(_fig(figures.table3_figure(df, out, name=f"{rs.name}-sr.png"),
-                               "SR by loss set: ours (± std across training seeds) beside the "
-                               "published values.", out))
-    for s in figures.episode_strips(rs, out, prefix=f"{rs.name}-strip", by="tag"):
-        sec["strips"].append(_fig(s["path"], _strip_caption(s, "loss set"), out))
-    return sec
-
-
-def section_closeloop(rs: ResultSet, out: Path) -> dict:
-    sec = _section_common(rs)
-    df = rs.df
-    sec["tables"].append(_write_table(tables.closeloop_spec(df), rs.name, out))
-    sec["figures"].append(_fig(figures.closeloop_figure(df, out, name=f"{rs.name}.png"),
-                               "SR against h per env and macro (bands: ± std across training "
-                               "seeds); stars: the paper's macro SR at h=5 and h=25.", out))
-    for s in figures.episode_strips(rs, out, prefix=f"{rs.name}-strip", by="h"):
-        sec["strips"].append(_fig(s["path"], _strip_caption(s, "h"), out))
+    for t in tables.experiment_tables(rs.experiment, rs.df):
+        sec["tables"].append(_write_table(t, rs.name, out))
+    figure, suffix, caption, by, what = SR_SECTIONS.get(rs.experiment,
+                                                        (None, "", "", "tag", "tag"))
+    if figure is not None:
+        sec["figures"].append(_fig(figure(rs.df, out, name=f"{rs.name}-{suffix}.png"), caption,
+                                   out))
+    for s in figures.episode_strips(rs, out, prefix=f"{rs.name}-strip", by=by):
+        sec["strips"].append(_fig(s["path"], _strip_caption(s, what), out))
     return sec
 
 
@@ -304,18 +296,8 @@ def section_probes(rs: ResultSet, out: Path) -> dict:
     return sec
 
 
-def section_tagged(rs: ResultSet, out: Path) -> dict:
-    """An experiment without a section of its own: SR per (method, tag) and env, strips."""
-    sec = _section_common(rs)
-    for t in tables.experiment_tables(rs.experiment, rs.df):
-        sec["tables"].append(_write_table(t, rs.name, out))
-    for s in figures.episode_strips(rs, out, prefix=f"{rs.name}-strip", by="tag"):
-        sec["strips"].append(_fig(s["path"], _strip_caption(s, "tag"), out))
-    return sec
-
-
-BUILDERS = {"table1": section_table1, "table3": section_table3, "closeloop": section_closeloop,
-            "probes": section_probes}
+BUILDERS = {"probes": section_probes}
+"""Experiments whose section is not ``section_sr``."""
 
 
 # --- the report ----------------------------------------------------------------------------------
@@ -341,7 +323,7 @@ def build(runs: Path, out: Path | None = None) -> Report:
                                  "error": rs.error or "no result rows"})
                 continue
             try:
-                sec = BUILDERS.get(exp, section_tagged)(rs, out)
+                sec = BUILDERS.get(exp, section_sr)(rs, out)
             except Exception as e:  # one broken result set must not sink the whole report
                 report.errors.append(f"{rs.name}: {type(e).__name__}: {e}")
                 sec = {**_section_common(rs), "empty": True,

@@ -28,10 +28,10 @@ from typing import Any
 from harness.config import (
     DEFAULT_PRESET,
     PAPER_TRAIN_SEEDS,
-    SECTIONS,
     Config,
     ConfigError,
     apply_overrides,
+    field_info,
     make_config,
 )
 from harness.experiments import H_VALUES, LOSS_SETS, loss_set_overrides
@@ -64,18 +64,11 @@ def _field_type(key: str) -> type:
         return int
     if key == LOSS_SET_PARAM:
         return str
-    if "." not in key:
-        raise StudyError(f"unknown search-space key {key!r}: expected section.field (sections: "
-                         f"{', '.join(SECTIONS)}) or one of {', '.join(SPECIAL_PARAMS)}")
-    section, name = key.split(".", 1)
-    if section not in SECTIONS:
-        raise StudyError(f"unknown search-space key {key!r}: section must be one of "
-                         f"{', '.join(SECTIONS)}")
-    fields = Config.model_fields[section].annotation.model_fields
-    if name not in fields:
-        raise StudyError(f"unknown search-space key {key!r}; valid {section} keys: "
-                         f"{', '.join(fields)}")
-    typ = fields[name].annotation
+    try:
+        typ = field_info(key).annotation
+    except ConfigError as e:
+        raise StudyError(f"bad search-space key {key!r} ({e}; or one of "
+                         f"{', '.join(SPECIAL_PARAMS)})") from None
     if typing.get_origin(typ) is typing.Literal and all(isinstance(a, str)
                                                          for a in typing.get_args(typ)):
         typ = str

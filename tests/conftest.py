@@ -56,3 +56,16 @@ def smoke_dataset(smoke_runs, smoke_cfg):
         return open_dataset(cfg, smoke_runs, verify=False)
 
     return get
+
+
+def run_python(code: str) -> str:
+    """Run ``code`` in a fresh interpreter at the repository root; return its stdout (the test
+    fails with its stderr if it does not exit 0). For checks of what a module imports."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         cwd=Path(__file__).parent.parent, timeout=300)
+    assert res.returncode == 0, res.stderr
+    return res.stdout

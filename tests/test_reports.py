@@ -10,12 +10,11 @@ from __future__ import annotations
 
 import importlib.util
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import pandas as pd
 import pytest
+from conftest import run_python
 
 FIXTURES = Path(__file__).parent / "fixtures"
 RUNS = FIXTURES / "results"
@@ -43,12 +42,10 @@ def built(tmp_path_factory):
             f"r = build(Path({str(RUNS)!r}), Path({str(out)!r})); "
             "print(json.dumps({'index': str(r.index), 'present': r.present, "
             "'missing': r.missing, 'errors': r.errors, "
-            "'heavy': sorted(m for m in ('torch', 'models', 'lightning', 'probes', 'envs') "
+            "'heavy': sorted(m for m in ('torch', 'models', 'lightning', 'probes', 'envs', "
+            "'harness', 'sweeps') "
             "if m in sys.modules)}))")
-    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         cwd=Path(__file__).parent.parent, timeout=300)
-    assert res.returncode == 0, res.stderr
-    return out, json.loads(res.stdout.strip().splitlines()[-1])
+    return out, json.loads(run_python(code).strip().splitlines()[-1])
 
 
 # --- tables ----------------------------------------------------------------------------------------

@@ -163,9 +163,7 @@ def test_nan_loss_is_recorded_as_failed(tmp_path, smoke_cfg, smoke_dataset):
 
 def test_checkpoint_stores_its_config_and_loads_without_the_harness(smoke_model):
     """A run folder's model loads with ``models`` alone, its sections validated on load."""
-    import subprocess
-    import sys
-    from pathlib import Path
+    from conftest import run_python
 
     run = smoke_model("tworoom", "rwm")
     ck = torch.load(run / "model.ckpt", weights_only=False, map_location="cpu")
@@ -177,7 +175,5 @@ def test_checkpoint_stores_its_config_and_loads_without_the_harness(smoke_model)
             "print(type(m).__name__, m.cfg.segment, "
             "sorted(k for k in sys.modules if k.split('.')[0] in ('harness', 'sweeps', "
             "'reports')))")
-    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         cwd=Path(__file__).parent.parent, timeout=300)
-    assert res.returncode == 0, res.stderr
-    assert res.stdout.split() == ["RWMModule", "3", "[]"], res.stdout
+    out = run_python(code)
+    assert out.split() == ["RWMModule", "3", "[]"], out

@@ -59,10 +59,11 @@ def test_named_studies_are_valid():
 
 
 @pytest.mark.parametrize("space, match", [
-    ({"model.nope": [1]}, "unknown search-space key 'model.nope'; valid model keys"),
-    ({"model.lambda_enc": [1.0]}, "unknown search-space key 'model.lambda_enc'"),
-    ({"nope": [1]}, "unknown search-space key 'nope'"),
-    ({"foo.bar": [1]}, "section must be one of"),
+    ({"model.nope": [1]}, "bad search-space key 'model.nope' (unknown key 'model.nope'; "
+                          "valid model keys: encoder, "),
+    ({"model.lambda_enc": [1.0]}, "unknown key 'model.lambda_enc'"),
+    ({"nope": [1]}, "bad search-space key 'nope' (bad key 'nope': expected section.field"),
+    ({"foo.bar": [1]}, "unknown config section 'foo'; choose from data, model, rwm"),
     ({"plan.h": []}, "empty choice list for 'plan.h'"),
     ({"plan.h": ["five"]}, "bad choice 'five' for 'plan.h': expected int"),
     ({"plan.h": [5.5]}, "expected int"),

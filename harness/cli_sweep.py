@@ -1,4 +1,4 @@
-"""What ``harness sweep`` prints: the best trial and a table of every trial."""
+"""What ``harness sweep`` prints (part of the CLI): the best trial and a table of every trial."""
 
 from __future__ import annotations
 
