@@ -1,7 +1,9 @@
 """Goal-conditioned environments, their data-collection policies and the dataset format.
 
-All ids are registered here, in one place, with string entry points, so importing ``envs`` is
-cheap and MuJoCo is imported only when a MuJoCo env is made.
+All env ids and collection policies are registered here, in one place, with string entry
+points, so importing ``envs`` is cheap and MuJoCo is imported only when a MuJoCo env is made. A
+new policy is one entry of :data:`POLICIES` (plus :data:`POLICY_FIELDS` if it reads a ``data``
+field); making it an env's default is one line of :data:`DEFAULT_POLICY`.
 """
 
 from __future__ import annotations

@@ -76,10 +76,6 @@ def _grouped_bars(ax, groups: list[str], series: list[tuple[str, str, list, list
     ax.set_xticks(x, groups)
 
 
-def _mean_std(x: pd.Series) -> tuple[float, float]:
-    return mean_std(x)[:2]
-
-
 def _probe_val(probes: pd.DataFrame | None) -> pd.DataFrame | None:
     if probes is None or not len(probes):
         return None
@@ -108,9 +104,9 @@ def probe_r2_figure(probes: pd.DataFrame | None, out: Path,
         s = d[(d["probe"] == probe) & (d["eval_on"] == on)]
         series = []
         for m in methods:
-            ms = [_mean_std(s[(s["method"] == m) & (s["env"] == e)]["r2"]) for e in envs]
-            series.append((method_label(m).split(" ")[0], m, [a for a, _ in ms],
-                           [b for _, b in ms]))
+            ms = [mean_std(s[(s["method"] == m) & (s["env"] == e)]["r2"]) for e in envs]
+            series.append((method_label(m).split(" ")[0], m, [x[0] for x in ms],
+                           [x[1] for x in ms]))
         _grouped_bars(ax, [env_label(e) for e in envs], series)
         ax.set_title(title, fontsize=10)
         _style(ax, "R² (validation)" if ax is axes[0] else "", (min(0, _floor(d)), 1.05))
@@ -146,8 +142,8 @@ def constructed_probe_figure(probes: pd.DataFrame | None, out: Path,
         s = d[d["probe"] == probe]
         series = []
         for on in ons:
-            ms = [_mean_std(s[(s["eval_on"] == on) & (s["env"] == e)]["r2"]) for e in envs]
-            series.append((PROBE_EVAL_LABEL[on], on, [a for a, _ in ms], [b for _, b in ms]))
+            ms = [mean_std(s[(s["eval_on"] == on) & (s["env"] == e)]["r2"]) for e in envs]
+            series.append((PROBE_EVAL_LABEL[on], on, [x[0] for x in ms], [x[1] for x in ms]))
         _grouped_bars(ax, [env_label(e) for e in envs], series)
         ax.set_title(title, fontsize=10)
         ax.legend(frameon=False, fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.1),
@@ -243,10 +239,10 @@ def table3_figure(df: pd.DataFrame | None, out: Path,
     d = df[df["env"] == "pusht"] if "pusht" in set(df["env"]) else df
     ck = per_checkpoint(d, keys=("tag",))
     tags = tag_order(pd.unique(ck["tag"]))
-    ms = [_mean_std(ck[ck["tag"] == t]["sr"]) for t in tags]
+    ms = [mean_std(ck[ck["tag"] == t]["sr"]) for t in tags]
     fig = Figure(figsize=(6.4, 3.6))
     ax = fig.subplots()
-    _grouped_bars(ax, tags, [("ours (measured)", "rwm", [a for a, _ in ms], [b for _, b in ms]),
+    _grouped_bars(ax, tags, [("ours (measured)", "rwm", [x[0] for x in ms], [x[1] for x in ms]),
                              ("published (paper)", "random",
                               [pub.TABLE3[t].mean if t in pub.TABLE3 else np.nan for t in tags],
                               [np.nan] * len(tags))])
