@@ -50,17 +50,17 @@ def test_probe_then_report_shows_it(smoke_runs, tmp_path):
     assert "No results yet</strong>" not in html.split('id="probes"')[1].split("</section>")[0]
 
 
-def test_run_and_a_failed_cell_exits_1(smoke_runs):
-    runs = ("--runs", str(smoke_runs))
-    out = _ok(harness("run", "table1", *SMOKE, "--env", "tworoom", "--method", "rwm",
-                      "--workers", "1", *runs))
-    assert "Reference floors, measured (all goals)" in out and "no-op" in out
+def test_run_with_a_failed_cell_exits_1(smoke_runs):
+    """A diverging training fails its cells; the reference cells still run and are shown."""
     res = harness("run", "table1", *SMOKE, "--env", "tworoom", "--method", "rwm", "--workers",
-                  "1", "--set", "train.lr=1e30", "--set", "train.grad_clip=0", *runs)
+                  "1", "--set", "train.lr=1e30", "--set", "train.grad_clip=0", "--runs",
+                  str(smoke_runs))
     assert res.exit_code == 1, res.output
-    assert "failed cell train tworoom rwm s0: TrainingFailed" in res.output
-    assert "failed cell eval tworoom rwm s0: dependency failed" in res.output
-    assert "random actions" in res.output  # the other cells still ran and are shown
+    out = res.output
+    assert "failed cell train tworoom rwm s0: TrainingFailed" in out
+    assert "failed cell eval tworoom rwm s0: dependency failed" in out
+    assert "Reference floors, measured (all goals)" in out and "random actions" in out
+    assert "no-op" in out and "results: " in out and "Traceback" not in out
 
 
 def test_config_shows_every_section_and_its_meaning():
