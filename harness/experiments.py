@@ -185,9 +185,8 @@ def plan(name: str, *, preset: str, runs: Path, envs: list[str] | None = None,
     for m in method_list:
         if m not in valid:
             raise ConfigError(f"unknown method {m!r} for {name}; choose from {', '.join(valid)}")
-    learned = [m for m in method_list if m in METHODS]
-    ref_rows = [m for m in method_list if m in REFERENCES]
-    ref_rows += [m for m in REFERENCES if refs and m not in ref_rows]
+    rows = [m for m in method_list if m in METHODS] + [m for m in method_list if m in REFERENCES]
+    rows += [m for m in REFERENCES if refs and m not in rows]
     explicit = any(o.split("=", 1)[0].strip() == "eval.train_seeds" for o in overrides)
     cfgs = {}
     for e in env_list:
@@ -197,7 +196,7 @@ def plan(name: str, *, preset: str, runs: Path, envs: list[str] | None = None,
     seeds = spec.seeds(next(iter(cfgs.values())), explicit)
     cells, jobs = [], []
     for (e, tag), cfg in cfgs.items():
-        for m in learned + ref_rows:
+        for m in rows:
             for s in (seeds if m in METHODS else seeds[:1]):
                 cj = cell_jobs(cfg, m, s, runs, spec.stage)
                 cid = f"{e}-{m}-s{s}" + (f"-{tag}" if tag else "")
@@ -206,13 +205,12 @@ def plan(name: str, *, preset: str, runs: Path, envs: list[str] | None = None,
     choices = {}
     if env_list != [env_name(e) for e in spec.envs]:
         choices["envs"] = env_list
-    if learned + ref_rows != list(spec.methods) + (list(REFERENCES) if spec.references else []):
-        choices["methods"] = learned + ref_rows
+    if rows != list(spec.methods) + (list(REFERENCES) if spec.references else []):
+        choices["methods"] = rows
     if overrides:
         choices["overrides"] = overrides
     out = runs / "results" / suffixed(f"{name}-{preset}", choices)
-    return Plan(spec, preset, env_list, learned + ref_rows, seeds, overrides, cells,
-                merge(jobs), out)
+    return Plan(spec, preset, env_list, rows, seeds, overrides, cells, merge(jobs), out)
 
 
 def _protocol(p: Plan) -> dict:
