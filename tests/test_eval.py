@@ -200,3 +200,19 @@ def test_stage_lock_is_exclusive_and_says_it_waits(tmp_path):
     t.join(5)
     assert order == ["first", "second"]
     assert messages and "waiting for" in messages[0] and str(folder) in messages[0]
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_evaluation_and_probes_run_on_the_training_device(tmp_path, smoke_cfg):
+    """On a GPU machine the model trains on the GPU, and its evaluation and probes run there
+    too; every row records the device that ran it (``pytest -m gpu``)."""
+    from envs.files import read_json
+    from harness.scheduler import build
+
+    cfg = smoke_cfg("tworoom")
+    run = build(cfg, "rwm", 0, tmp_path, "train")
+    assert read_json(run / "summary.json")["device_type"] == "cuda"
+    for final, rows in (("eval", "episodes.parquet"), ("probe", "probes.parquet")):
+        df = pd.read_parquet(build(cfg, "rwm", 0, tmp_path, final) / rows)
+        assert df.device.str.startswith("cuda").all(), (final, df.device.iloc[0])
