@@ -1,7 +1,9 @@
 """Goal-conditioned environments, their data-collection policies and the dataset format.
 
-All ids are registered here, in one place, with string entry points, so importing ``envs`` is
-cheap and MuJoCo is imported only when a MuJoCo env is made.
+All env ids and collection policies are registered here, in one place, with string entry
+points, so importing ``envs`` is cheap and MuJoCo is imported only when a MuJoCo env is made. A
+new policy is one entry of :data:`POLICIES` (plus :data:`POLICY_FIELDS` if it reads a ``data``
+field); making it an env's default is one line of :data:`DEFAULT_POLICY`.
 """
 
 from __future__ import annotations
@@ -32,7 +34,21 @@ POLICIES: dict[str, dict[str, str]] = {
     "cube": {"oracle": "envs.cube:CubeNoisyOracle"},
     "reacher": {"random": "envs.base:RandomPolicy"},
 }
-"""Data-collection policies per env; the first is the default (PROTOCOL.md: the anchors' data)."""
+"""The data-collection policies of each env (``data.policy``), with string entry points."""
+
+DEFAULT_POLICY: dict[str, str] = {
+    "pusht": "expert",
+    "tworoom": "expert",
+    "cube": "oracle",
+    "reacher": "random",
+}
+"""The policy the presets collect with (``make_config`` writes it into ``data.policy``)."""
+
+POLICY_FIELDS: dict[tuple[str, str], dict[str, str]] = {
+    ("pusht", "weak"): {"action_scale": "policy_scale"},
+}
+"""(env, policy) -> {policy keyword: the ``data`` field passed to it}; the fields a policy reads
+(and so the only policy fields in its dataset's key)."""
 
 for _name, _id in ENVS.items():
     if _id not in gym.registry:
@@ -70,15 +86,36 @@ def make_env(name: str, resolution: int = 64, **kwargs):
     return env_class(name)(resolution=resolution, **kwargs)
 
 
-def default_policy(name: str) -> str:
-    return next(iter(POLICIES[env_name(name)]))
+def check_policy(env: str, policy: str) -> None:
+    """Raise ConfigError unless ``policy`` is one of ``env``'s collection policies."""
+    from envs.config import ConfigError
+
+    valid = POLICIES[env_name(env)]
+    if policy not in valid:
+        raise ConfigError(f"unknown data.policy {policy!r} for {env}; choose from "
+                          f"{', '.join(valid)}")
+
+
+def policy_kwargs(env: str, data) -> dict:
+    """The keyword arguments the policy of ``data`` (a DataConfig) takes from it."""
+    fields = POLICY_FIELDS.get((env_name(env), data.policy), {})
+    return {kw: getattr(data, f) for kw, f in fields.items()}
+
+
+MUJOCO_ENVS = ("cube", "reacher")
+"""Envs rendered by MuJoCo (``data.supersample`` applies to them)."""
+
+
+def env_kwargs(env: str, data) -> dict:
+    """The keyword arguments the env of ``data`` (a DataConfig) is built with: its rendering
+    options (evaluation and probe renders use the dataset's, recorded in its manifest)."""
+    return {"supersample": data.supersample} if data.supersample > 1 else {}
 
 
 def make_policy(name: str, policy: str | None = None, **kwargs):
-    """A data-collection policy of an env (its default, as PROTOCOL.md describes, if
-    ``policy`` is None)."""
-    choices = POLICIES[env_name(name)]
-    policy = policy or default_policy(name)
-    if policy not in choices:
-        raise ValueError(f"unknown policy {policy!r} for {name}; choose from {', '.join(choices)}")
-    return _load(choices[policy])(**kwargs)
+    """A data-collection policy of an env (default: the env's default policy), as PROTOCOL.md
+    describes."""
+    env = env_name(name)
+    policy = DEFAULT_POLICY[env] if policy is None else policy
+    check_policy(env, policy)
+    return _load(POLICIES[env][policy])(**kwargs)

@@ -24,6 +24,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from envs.config import parse
+from models.config import RWMConfig
 from models.lit import R2, WorldModelModule, segment_lengths
 from models.rwm import IDM, rwm_losses
 
@@ -61,34 +63,48 @@ class StateFeatures(nn.Module):
 
 
 class OracleModule(WorldModelModule):
-    """State features + RWM's IDM trained with RWM's losses on the true latents."""
+    """State features + RWM's IDM trained with RWM's losses (section ``rwm``) on the true
+    latents. The ``model`` section's encoder fields are not read (no image encoder)."""
 
     method = "oracle"
 
-    def __init__(self, model: dict, train: dict, *, resolution: int, action_dim: int,
+    def __init__(self, model: dict, rwm: dict, train: dict, *, resolution: int, action_dim: int,
                  total_steps: int, probe_dim: int, probe_angles: tuple[int, ...] = ()):
         super().__init__(model, train, resolution=resolution, action_dim=action_dim,
                          total_steps=total_steps)
-        self.save_hyperparameters()
-        m = self.mcfg
+        self.cfg = parse(RWMConfig, rwm, "rwm")
+        self.segment = self.cfg.segment
         self.encoder = StateFeatures(probe_dim, tuple(probe_angles))  # replaces the image encoder
         dim = feature_dim(probe_dim, tuple(probe_angles))
-        self.idm = IDM(dim, m.history, self.block, m.idm_hidden)
+        self.idm = IDM(dim, self.mcfg.history, self.block, self.cfg.idm_hidden)
         self._r2_enc, self._r2_int = R2(), R2()
+
+    @classmethod
+    def for_training(cls, kwargs: dict, trains_on=None, dm=None) -> OracleModule:
+        """The module to train on ``dm``: its probe-state layout from the env's spec, the
+        feature statistics fitted on the training rows."""
+        from envs import env_spec
+
+        if dm is None:
+            raise ValueError("the state oracle needs its DataModule to fit its features")
+        spec = env_spec(dm.ds.env)
+        mod = cls(**kwargs, probe_dim=spec.probe_state_dim, probe_angles=tuple(spec.probe_angles))
+        rows = np.unique(dm.view.frame_rows(dm.train_anchors).ravel())
+        mod.encoder.fit(dm.ds.probe_state[rows])
+        return mod
 
     def encode_states(self, states: torch.Tensor) -> torch.Tensor:
         return self.encoder(states)
 
     def _losses(self, batch, train: bool):
-        m = self.mcfg
+        c, k = self.cfg, self.mcfg.history
         z = self.encode_states(batch["probe"])  # (B, k-1+L+1, D)
-        if train:
-            return rwm_losses(z, batch["actions"], self.idm, history=m.history,
-                              use_int=m.loss_int, use_enc=m.loss_enc,
-                              use_consist=m.loss_consist, lambda_enc=m.lambda_enc,
-                              lambda_consist=m.lambda_consist,
-                              lengths=segment_lengths(m, len(z), z.device))
-        return rwm_losses(z, batch["actions"], self.idm, history=m.history)
+        if not train:  # all three terms measured on validation, on full-length paths
+            return rwm_losses(z, batch["actions"], self.idm, history=k)
+        return rwm_losses(z, batch["actions"], self.idm, history=k, use_int=c.loss_int,
+                          use_enc=c.loss_enc, use_consist=c.loss_consist,
+                          lambda_enc=c.lambda_enc, lambda_consist=c.lambda_consist,
+                          lengths=segment_lengths(c, len(z), z.device))
 
     def training_step(self, batch, batch_idx):
         out = self._losses(batch, train=True)
@@ -113,17 +129,9 @@ class OracleModule(WorldModelModule):
         self.log("val/r2_int", self._r2_int.compute())
 
 
-def build_oracle(kwargs: dict, dm, spec) -> OracleModule:
-    """The module of a training run, its feature statistics fitted on the training rows."""
-    mod = OracleModule(**kwargs, probe_dim=spec.probe_state_dim,
-                       probe_angles=tuple(spec.probe_angles))
-    rows = np.unique(dm.view.frame_rows(dm.train_anchors).ravel())
-    mod.encoder.fit(dm.ds.probe_state[rows])
-    return mod
-
-
-def oracle_planner(module: OracleModule, *, h: int, horizon: int = 0, device: str = "cpu"):
-    """RWM's PathPlanner on probe states instead of images."""
+def oracle_planner(module: OracleModule, plan, *, seed: int = 0, device="cpu"):
+    """RWM's PathPlanner (``plan.h``, ``plan.horizon``) on probe states instead of images
+    (deterministic: ``seed`` is not used)."""
     from models.planners import PathPlanner
 
     module = module.to(device).eval()
@@ -135,5 +143,5 @@ def oracle_planner(module: OracleModule, *, h: int, horizon: int = 0, device: st
         return module.unstandardise_blocks(module.idm(hist, nxt)).cpu().numpy()
 
     m = module.mcfg
-    return PathPlanner(encode, decode, frame_skip=m.frame_skip, history=m.history, h=h,
-                       horizon=horizon, source="probe")
+    return PathPlanner(encode, decode, frame_skip=m.frame_skip, history=m.history, h=plan.h,
+                       horizon=plan.horizon, source="probe")

@@ -103,12 +103,14 @@ def above(table1: pd.DataFrame | None, other: str, label: str) -> Claim:
 
 
 def table3_order(table3: pd.DataFrame | None) -> Claim:
-    sr = {k[0]: v for k, v in _sr(table3[table3["env"] == "pusht"] if table3 is not None
-                                   and len(table3) else None, ("tag",)).items()}
-    with_int = [k for k, (li, _, _) in published.LOSS_SETS.items() if li]
-    paper = ", ".join(f"{k} {published.TABLE3[k]}" for k in published.LOSS_SETS)
-    ours = ", ".join(f"{k} {_f(sr.get(k))}" for k in published.LOSS_SETS)
-    if "enc+consist" not in sr or any(k not in sr for k in with_int):
+    d = table3[table3["env"] == "pusht"] if table3 is not None and len(table3) else None
+    sr = {k[0]: v for k, v in _sr(d, ("tag",)).items()}
+    paper = ", ".join(f"{k} {v}" for k, v in published.TABLE3.items())
+    ours = ", ".join(f"{k} {_f(v)}" for k, v in sr.items()) or "-"
+    with_int = sorted(set(d.loc[d["loss_int"].astype(bool), "tag"])) if d is not None and \
+        "loss_int" in d else []
+    without = sorted(set(d.loc[~d["loss_int"].astype(bool), "tag"])) if with_int else []
+    if "enc+consist" not in without or not with_int:
         verdict = NOT_MEASURED
     else:
         gap = min(sr[k] for k in with_int) - sr["enc+consist"]

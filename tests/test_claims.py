@@ -18,6 +18,7 @@ def _episodes(rates: dict[tuple, float], extra: dict | None = None, n: int = 20)
                            success=i < k, hard=True, wall_s=0.01 if method == "rwm" else 0.5)
                 if len(key) > 2:
                     row["tag"] = key[2]
+                    row["loss_int"] = "int" in str(key[2]).split("+") or key[2] == "all"
                     if str(key[2]).startswith("h"):
                         row["h"] = int(key[2][1:])
                 rows.append(row)

@@ -21,13 +21,25 @@ def test_state_features_standardise_and_do_not_jump_at_the_wrap():
 
 
 def test_oracle_trains_and_plans_through_the_pipeline(smoke_model, smoke_cfg, smoke_runs):
-    from harness.pipeline import evaluate, make_planner
-    from harness.runs import read_json
+    import pandas as pd
 
+    from envs.files import read_json
+    from harness.stages import evaluate, open_dataset
+    from models.methods import load, method
+    from models.train import load_module
+
+    cfg = smoke_cfg("tworoom")
     run = smoke_model("tworoom", "oracle")
     summary = read_json(run / "summary.json")
-    assert summary["steps"] == smoke_cfg("tworoom").train.max_steps
-    planner = make_planner(smoke_cfg("tworoom"), "oracle", 0, smoke_runs)
+    assert summary["steps"] == cfg.train.max_steps
+    module = load_module(run)
+    ds = open_dataset(cfg, smoke_runs)
+    # the latent is the standardised probe state (TwoRoom: agent x, y), fitted on the data
+    z = module.encode_states(torch.as_tensor(ds.probe_state, dtype=torch.float64)).numpy()
+    assert z.shape == (len(ds), 2)
+    assert np.abs(z.mean(0)).max() < 0.2 and np.all(np.abs(z.std(0) - 1) < 0.2)
+    planner = load(method("oracle").planner)(module, cfg.plan)
     assert planner.source == "probe"
-    out = evaluate(smoke_cfg("tworoom"), "oracle", 0, smoke_runs)
-    assert read_json(out / "status.json")["state"] == "done"
+    out = evaluate(cfg, "oracle", 0, smoke_runs)
+    df = pd.read_parquet(out / "episodes.parquet")
+    assert len(df) == cfg.eval.episodes * len(cfg.eval.eval_seeds) and set(df.method) == {"oracle"}
