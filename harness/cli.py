@@ -114,7 +114,7 @@ def _run_experiment(name: str, root: Path, workers: int, **kw) -> Path:
     rs = results.read(out)
     typer.echo(tables.protocol_line(rs.meta))
     if rs.usable:
-        for t in tables.experiment_tables(rs.experiment, rs.df, published=False):
+        for t in tables.experiment_tables(rs.experiment, rs.df, published=False, meta=rs.meta):
             typer.echo(tables.to_text(t))
     failures = rs.meta.get("failures") or {}
     for k, v in failures.items():

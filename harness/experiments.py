@@ -30,7 +30,7 @@ from pathlib import Path
 from envs import ENVS, env_name
 from envs.files import write_json, write_parquet
 from harness.config import Config, ConfigError, apply_overrides, make_config, to_dict
-from harness.runs import suffixed
+from harness.runs import dataset_dir, model_dir, suffixed
 from harness.scheduler import Job, cell_jobs, merge, run_jobs
 from models.methods import METHODS, REFERENCES
 
@@ -48,6 +48,9 @@ LOSS_SETS: dict[str, tuple[bool, bool, bool]] = {
 
 H_VALUES: tuple[int, ...] = (5, 10, 15, 20, 25)
 """The paper's closed-loop intervals h (env steps between two replans)."""
+
+SCALING_STEPS: tuple[int, ...] = (400, 800, 1600, 3200)
+"""Training budgets (``train.max_steps``) of the scaling experiment."""
 
 ABLATION_SEED = 3072
 """The paper's training seed for every ablation (Table 3, closed-loop interval, probes)."""
@@ -107,7 +110,8 @@ class Experiment:
 EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
     Experiment("table1", "Table 1: every method on every env, with the random and no-op floors",
                references=True),
-    Experiment("table3", "Table 3: RWM trained with each loss set (PushT)", methods=("rwm",),
+    Experiment("table3", "Table 3: RWM trained with each loss set (PushT), beside the state "
+               "oracle trained with the same loss set", methods=("rwm", "oracle"),
                envs=("pusht",), tags={n: loss_set_overrides(n) for n in LOSS_SETS},
                seeds=ablation_seeds),
     Experiment("closeloop", "Closed-loop interval: one RWM per env evaluated at each h",
@@ -115,9 +119,10 @@ EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
                seeds=ablation_seeds),
     Experiment("probes", "Frozen-encoder state and action probes of RWM and LeWM",
                stage="probe", methods=("rwm", "lewm"), seeds=reused_seed),
-    # scaling: RWM trained at several budgets, e.g.
-    # Experiment("scaling", "RWM SR against training steps", methods=("rwm",),
-    #            tags={f"steps{n}": (f"train.max_steps={n}",) for n in (200, 800, 3200)}),
+    Experiment("scaling", "Does compute close the gap? RWM and the state oracle trained at "
+               "several budgets on the same data", methods=("rwm", "oracle"),
+               envs=("pusht", "reacher"),
+               tags={f"steps{n}": (f"train.max_steps={n}",) for n in SCALING_STEPS}),
 )}
 """``harness run NAME`` runs ``EXPERIMENTS[NAME]``."""
 
@@ -230,6 +235,27 @@ def _protocol(p: Plan) -> dict:
     return out
 
 
+def _dataset_facts(folder: Path) -> dict:
+    """What the report shows about a dataset: its size, policy and provenance block."""
+    from envs.dataset import MANIFEST
+    from envs.files import read_json
+
+    m = read_json(folder / MANIFEST, {}) or {}
+    keep = ("env", "policy", "episodes", "episode_steps", "env_steps", "resolution",
+            "render_every", "env_kwargs", "collect_wall_s", "content_hash", "provenance")
+    return {k: m[k] for k in keep if k in m}
+
+
+def _model_facts(folder: Path, runs: Path) -> dict:
+    """The trained model's folder, steps, wall time and final validation metrics."""
+    from envs.files import read_json
+
+    s = read_json(folder / "summary.json", {}) or {}
+    out = {"folder": str(folder.relative_to(runs))}
+    out.update({k: v for k, v in s.items() if k in ("steps", "wall_s") or k.startswith("val/")})
+    return out
+
+
 def run(p: Plan, runs: Path, workers: int = 2) -> Path:
     """Run a plan's jobs (``workers`` processes; 0: in this process), then gather the cells'
     rows and strips into the results folder and write its ``meta.json``; return the folder."""
@@ -239,11 +265,16 @@ def run(p: Plan, runs: Path, workers: int = 2) -> Path:
     failures = run_jobs(p.jobs, runs, workers, f"{p.spec.name} ({p.preset})")
     tag_keys = sorted({o.split("=", 1)[0] for extra in p.spec.tags.values() for o in extra})
     p.out.mkdir(parents=True, exist_ok=True)
-    frames, cells = [], {}
+    frames, cells, datasets = [], {}, {}
     for c in p.cells:
+        data = dataset_dir(c.cfg, runs)
         entry = {"env": c.env, "method": c.method, "seed": c.seed, "tag": c.tag,
                  "artifact": str(c.folder.relative_to(runs)), "strip": None,
-                 "config": to_dict(c.cfg)}
+                 "dataset": str(data.relative_to(runs)), "config": to_dict(c.cfg)}
+        if entry["dataset"] not in datasets:
+            datasets[entry["dataset"]] = _dataset_facts(data)
+        if c.method in METHODS:  # the trained model's validation metrics (scaling curves)
+            entry["model"] = _model_facts(model_dir(c.cfg, c.method, c.seed, runs), runs)
         rows = c.folder / p.spec.rows_file
         if rows.exists():
             df = pd.read_parquet(rows)
@@ -264,7 +295,7 @@ def run(p: Plan, runs: Path, workers: int = 2) -> Path:
         "description": p.spec.description, "preset": p.preset, "stage": p.spec.stage,
         "rows": p.spec.rows_file, "envs": p.envs, "methods": p.methods, "seeds": p.seeds,
         "tags": {t: list(o) for t, o in p.spec.tags.items()}, "overrides": p.overrides,
-        "protocol": _protocol(p), "cells": cells, "failures": failures,
+        "protocol": _protocol(p), "cells": cells, "datasets": datasets, "failures": failures,
         "wall_s": round(time.perf_counter() - t0, 1),
         "created": time.strftime("%Y-%m-%dT%H:%M:%S")})
     return p.out

@@ -32,7 +32,8 @@ from reports.tables import (  # noqa: E402
     tag_order,
 )
 
-COLORS = {"rwm": "#2b6cb0", "lewm": "#dd6b20", "gcidm": "#38a169", "random": "#a0aec0",
+COLORS = {"rwm": "#2b6cb0", "lewm": "#dd6b20", "gcidm": "#38a169", "oracle": "#805ad5",
+          "random": "#a0aec0",
           "noop": "#4a5568", "macro": "#1a202c", "pusht": "#2b6cb0", "cube": "#d53f8c",
           "reacher": "#38a169", "tworoom": "#dd6b20",
           "z": "#2b6cb0", "z_tilde": "#90cdf4", "z_z": "#2f855a", "z_ztilde": "#68d391",
@@ -184,6 +185,47 @@ def closeloop_figure(df: pd.DataFrame | None, out: Path,
     _style(ax, "success rate (%)", (0, 102))
     ax.legend(frameon=False, fontsize=8, ncol=2, loc="lower left")
     ax.set_title("Effect of the closed-loop interval", fontsize=11)
+    return _save(fig, out / name)
+
+
+def scaling_figure(df: pd.DataFrame | None, out: Path, models: dict | None = None,
+                   name: str = "scaling.png") -> Path | None:
+    """SR against training steps per env (RWM solid, the state oracle dashed, the paper's RWM
+    value dotted) and, below, RWM's validation action R^2 (encoded / constructed)."""
+    if df is None or not len(df) or "max_steps" not in df:
+        return None
+    models = models or {}
+    envs = envs_in(df)
+    long = sr_table(df, keys=("env", "method", "max_steps"), macro_over="none")
+    paper = next((r for r in pub.TABLE1 if r.key == "rwm"), None)
+    fig = Figure(figsize=(3.4 * len(envs), 5.2))
+    axes = fig.subplots(2, len(envs), squeeze=False, sharex="col",
+                        gridspec_kw={"height_ratios": [2, 1]})
+    for k, e in enumerate(envs):
+        ax, ax2 = axes[0][k], axes[1][k]
+        for m, ls in (("rwm", "-"), ("oracle", "--")):
+            s = long[(long["env"] == e) & (long["method"] == m)].sort_values("max_steps")
+            if len(s):
+                ax.plot(s["max_steps"].astype(int), s["mean"].astype(float), ls, marker="o",
+                        color=COLORS[m], label=method_label(m))
+        pv = paper.values.get(e) if paper else None
+        if pv is not None:
+            ax.axhline(pv.mean, ls=":", color=COLORS["rwm"], lw=1.2, label="RWM (published)")
+        ax.set_xscale("log", base=2)
+        ax.set_title(env_label(e), fontsize=11)
+        _style(ax, "success rate (%)" if k == 0 else "", (0, 102))
+        steps = sorted({n for (env, m, n) in models if env == e and m == "rwm"})
+        for key, ls in (("val/r2_enc", "-"), ("val/r2_int", "--")):
+            ys = [models[(e, "rwm", n)].get(key, np.nan) for n in steps]
+            if steps:
+                ax2.plot(steps, ys, ls, marker=".", color=COLORS["rwm"],
+                         label="RWM R² " + key.split("_")[-1])
+        ax2.set_xlabel("training steps")
+        _style(ax2, "val action R²" if k == 0 else "", (0, 1))
+        if k == 0:
+            ax.legend(frameon=False, fontsize=7, loc="lower right")
+            ax2.legend(frameon=False, fontsize=7, loc="upper left")
+    fig.suptitle("Does compute close the gap?", fontsize=11)
     return _save(fig, out / name)
 
 

@@ -21,15 +21,16 @@ import pandas as pd
 from jinja2 import Environment, FileSystemLoader, select_autoescape
 from markupsafe import Markup
 
-from reports import figures, tables
+from reports import claims, figures, tables
 from reports import published as pub
 from reports.results import ResultSet, find
 
-EXPERIMENTS = ("table1", "table3", "closeloop", "probes")
+EXPERIMENTS = ("table1", "table3", "closeloop", "probes", "scaling")
 """The paper's parts, always shown (with "no results yet" when missing); result folders of other
 experiments get a part of their own after these."""
 PART_LABEL = {"table1": "Table 1 (continuous control)", "table3": "Table 3 (component ablation)",
               "closeloop": "Closed-loop interval", "probes": "Probes (state / action R²)",
+              "scaling": "Scaling (SR against training steps)",
               "decode": "Physical-state decoding strips", "strips": "Episode strips"}
 PROVENANCE_COLS = ("config_hash", "git_commit", "date", "device", "torch_version")
 PROBE_SETTINGS = ("epochs", "hidden", "lr", "batch_size", "val_frac", "frame_skip", "segment",
@@ -261,7 +262,7 @@ SR_SECTIONS = {
 def section_sr(rs: ResultSet, out: Path) -> dict:
     """An evaluation experiment: its tables, its figure and one episode strip per cell kind."""
     sec = _section_common(rs)
-    for t in tables.experiment_tables(rs.experiment, rs.df):
+    for t in tables.experiment_tables(rs.experiment, rs.df, meta=rs.meta):
         sec["tables"].append(_write_table(t, rs.name, out))
     figure, suffix, caption, by, what = SR_SECTIONS.get(rs.experiment,
                                                         (None, "", "", "tag", "tag"))
@@ -296,8 +297,69 @@ def section_probes(rs: ResultSet, out: Path) -> dict:
     return sec
 
 
-BUILDERS = {"probes": section_probes}
+def section_scaling(rs: ResultSet, out: Path) -> dict:
+    sec = _section_common(rs)
+    models = tables.scaling_models(rs.meta)
+    sec["tables"].append(_write_table(tables.scaling_spec(rs.df, models), rs.name, out))
+    sec["figures"].append(_fig(figures.scaling_figure(rs.df, out, models,
+                                                      name=f"{rs.name}-steps.png"),
+                               "SR against training steps (log scale): RWM (solid) and the state "
+                               "oracle (dashed) trained at each budget on the same data; dotted: "
+                               "the paper's RWM. Below: RWM's validation action R² from encoded "
+                               "neighbours (enc) and along the constructed path (int).", out))
+    for st in figures.episode_strips(rs, out, prefix=f"{rs.name}-strip", by="tag"):
+        sec["strips"].append(_fig(st["path"], _strip_caption(st, "budget"), out))
+    return sec
+
+
+BUILDERS = {"probes": section_probes, "scaling": section_scaling}
 """Experiments whose section is not ``section_sr``."""
+
+
+# --- the claims ledger and the data -------------------------------------------------------------
+def primary(found: list[ResultSet]) -> dict[str, ResultSet]:
+    """Per experiment, the result set the ledger reads: the first usable one in ``find``'s order
+    (best preset first, a full run before a restricted one)."""
+    out: dict[str, ResultSet] = {}
+    for rs in found:
+        if rs.usable and rs.experiment not in out:
+            out[rs.experiment] = rs
+    return out
+
+
+def ledger_context(found: list[ResultSet]) -> dict:
+    picked = primary(found)
+    rows = claims.ledger({k: v.df for k, v in picked.items()})
+    return {"rows": [c.__dict__ for c in rows], "summary": claims.summary(rows),
+            "sources": {k: f"{v.name} (preset {v.preset})" for k, v in picked.items()}}
+
+
+def data_rows(found: list[ResultSet]) -> tuple[list[str], list[list[str]]]:
+    """One row per dataset any result set names (meta.json ``datasets``): its policy, size and
+    provenance (action statistics, object motion per goal offset, solved starts)."""
+    seen: dict[str, dict] = {}
+    for rs in found:
+        for path, facts in (rs.meta.get("datasets") or {}).items():
+            seen.setdefault(path, facts)
+    cols = ["Env", "Policy", "Episodes x steps", "Rendered every", "Action std", "Lag-1 autocorr",
+            "Motion per goal offset (mean)", "Starts already solved", "Dataset"]
+    rows = []
+    for path, f in sorted(seen.items(), key=lambda kv: (kv[1].get("env", ""), kv[0])):
+        prov = f.get("provenance") or {}
+        act = prov.get("actions") or {}
+        motion = prov.get("motion_per_goal_offset") or {}
+        rows.append([
+            tables.env_label(f.get("env", "?")), str(f.get("policy", "?")),
+            f"{f.get('episodes', '?')} x {f.get('episode_steps', '?')}",
+            str(f.get("render_every", 1)) + (f", supersample {f['env_kwargs']['supersample']}"
+                                            if (f.get("env_kwargs") or {}).get("supersample")
+                                            else ""),
+            ", ".join(f"{x:.2f}" for x in act.get("std", [])) or "-",
+            ", ".join(f"{x:.2f}" for x in act.get("lag1_autocorr", [])) or "-",
+            "; ".join(f"{k} {v['mean']:.3g} {v['unit']}" for k, v in motion.items()) or "-",
+            f"{100 * prov['already_solved_frac']:.1f}%" if "already_solved_frac" in prov else "-",
+            path])
+    return cols, rows
 
 
 # --- the report ----------------------------------------------------------------------------------
@@ -365,6 +427,9 @@ def build(runs: Path, out: Path | None = None) -> Report:
         "has_decode": has_decode,
         "n_sections": len(all_secs),
         "published": published_context(),
+        "ledger": ledger_context(found),
+        "data_cols": data_rows(found)[0],
+        "data_rows": data_rows(found)[1],
     }
     env = Environment(loader=FileSystemLoader(str(TEMPLATES)),
                       autoescape=select_autoescape(["html"]), trim_blocks=True,

@@ -21,11 +21,13 @@ from reports.aggregate import ENV_ORDER, METHOD_ORDER, fmt, mean_std, sr_table
 ENV_LABEL = {"pusht": "PushT", "cube": "Cube", "reacher": "Reacher", "tworoom": "TwoRoom",
              "macro": "Macro"}
 METHOD_LABEL = {"rwm": "RWM", "lewm": "LeWM (CEM)", "gcidm": "GC-IDM",
-                "random": "random actions", "noop": "no-op"}
+                "oracle": "state oracle", "random": "random actions", "noop": "no-op"}
 METHOD_INFERENCE = {"rwm": "Representation plan + IDM", "lewm": "CEM", "gcidm":
-                    "Goal-conditioned IDM", "random": "uniform random actions",
-                    "noop": "zero action"}
+                    "Goal-conditioned IDM", "oracle": "RWM plan + IDM on the true state",
+                    "random": "uniform random actions", "noop": "zero action"}
 LEARNED = ("rwm", "gcidm", "lewm")
+CEILING = ("oracle",)
+"""Rows that bound what the data and the planner allow (the state oracle)."""
 REFERENCE = ("random", "noop")
 FORMATS = ("md", "tex", "html")
 LOSS_TERMS = ("loss_int", "loss_enc", "loss_consist")
@@ -148,8 +150,10 @@ def table1_spec(df: pd.DataFrame, with_published: bool = True) -> Table:
                 continue
             long = sr_long(df, hard_only=hard)
             for kind, members, title in (
-                    ("measured", [m for m in order if m not in REFERENCE],
+                    ("measured", [m for m in order if m not in REFERENCE + CEILING],
                      f"Ours, measured ({label})"),
+                    ("reference", [m for m in order if m in CEILING],
+                     f"Ceiling: RWM's planner and IDM on the true state, measured ({label})"),
                     ("reference", [m for m in order if m in REFERENCE],
                      f"Reference floors, measured ({label})")):
                 rows = [[method_label(m), METHOD_INFERENCE.get(m, "")]
@@ -194,35 +198,47 @@ def _loss_flags(df: pd.DataFrame, tag: str) -> list[str]:
 
 
 def table3_spec(df: pd.DataFrame) -> Table:
-    """Table 3: SR by loss set (``tag``), our columns per env, then the paper's PushT column."""
+    """Table 3: SR by loss set (``tag``), our columns per env and method (RWM, then the state
+    oracle trained with the same loss set where it ran), then the paper's PushT column."""
     envs = envs_in(df)
+    present = list(pd.unique(df["method"])) if len(df) and "method" in df else ["rwm"]
+    methods = [m for m in METHOD_ORDER if m in present] + sorted(
+        m for m in present if m not in METHOD_ORDER)
+    multi = len(methods) > 1
     cols = ["Loss set", "L_int", "L_enc", "L_consist"]
-    for e in envs:
-        cols += [f"{env_label(e)} SR", f"{env_label(e)} hard"]
+    for m in methods:
+        for e in envs:
+            who = f"{method_label(m)} " if multi else ""
+            cols += [f"{who}{env_label(e)} SR", f"{who}{env_label(e)} hard"]
     cols += ["Seeds", "PushT SR (published)"]
     tags = tag_order(pd.unique(df["tag"])) if len(df) else list(pub.TABLE3)
     longs = {}
     if len(df):
         for hard in (False, True):
-            longs[hard] = sr_long(df, keys=("tag", "env"), hard_only=hard,
-                                   macro_over="none") if (not hard or "hard" in df) else None
+            longs[hard] = sr_long(df, keys=("method", "tag", "env"), hard_only=hard,
+                                  macro_over="none") if (not hard or "hard" in df) else None
     rows = []
     for t in tags:
         row = [t] + _loss_flags(df, t)
-        for e in envs:
-            for hard in (False, True):
-                lg = longs[hard]
-                if lg is None:
-                    row.append("-")
-                    continue
-                hit = lg[(lg["tag"] == t) & (lg["env"] == e)]
-                row.append(fmt(float(hit["mean"].iloc[0]), float(hit["std"].iloc[0]))
-                           if len(hit) else "-")
-        row.append(_seeds(df, tag=t) if len(df) else "0")
+        for m in methods:
+            for e in envs:
+                for hard in (False, True):
+                    lg = longs[hard]
+                    if lg is None:
+                        row.append("-")
+                        continue
+                    hit = lg[(lg["method"] == m) & (lg["tag"] == t) & (lg["env"] == e)]
+                    row.append(fmt(float(hit["mean"].iloc[0]), float(hit["std"].iloc[0]))
+                               if len(hit) else "-")
+        row.append(_seeds(df[df["method"] == methods[0]], tag=t) if len(df) else "0")
         p = pub.TABLE3.get(t)
         row.append(str(p) if p is not None else "-")
         rows.append(row)
     notes = [AGG_NOTE.split(";")[0] + ".", _protocol_note(df)] if len(df) else []
+    if "oracle" in methods:
+        notes.append("State oracle: RWM's planner and IDM with the true probe state as the "
+                     "latent, its IDM trained with the same loss set (L_consist has nothing to "
+                     "train there); the gap to RWM is what the representation costs.")
     notes.append(f"Published column: {pub.SOURCE_TABLE3} (training seed 3072); not our "
                  "measurements.")
     return Table("table3", "Table 3: component ablation of the RWM objective", cols,
@@ -417,6 +433,17 @@ def render(t: Table, fmt_: str = "md") -> str:
 
 
 # --- other experiments ---------------------------------------------------------------------------
+def scaling_models(meta: dict) -> dict:
+    """(env, method, max_steps) -> the model facts of a scaling results folder's cells."""
+    out = {}
+    for c in (meta.get("cells") or {}).values():
+        steps = ((c.get("config") or {}).get("train") or {}).get("max_steps")
+        if c.get("model") and steps is not None:
+            out[(c["env"], c["method"], int(steps))] = c["model"]
+    return out
+
+
+
 def tagged_spec(df: pd.DataFrame, name: str = "results") -> Table:
     """SR per (method, tag) and env: the table of an experiment without a builder of its own."""
     envs = envs_in(df)
@@ -436,8 +463,57 @@ def tagged_spec(df: pd.DataFrame, name: str = "results") -> Table:
                  [AGG_NOTE, _protocol_note(df)] if len(df) else [], "ll" + "r" * (len(envs) + 2))
 
 
-def experiment_tables(experiment: str, df: pd.DataFrame, published: bool = True) -> list[Table]:
-    """The tables of one experiment's rows (the report's and the terminal's)."""
+def scaling_spec(df: pd.DataFrame, models: dict | None = None) -> Table:
+    """SR against the training budget (``max_steps``) per env: RWM beside the state oracle,
+    with each point's validation action R^2 (encoded pairs / constructed paths) and the paper's
+    RWM value. ``models`` maps (env, method, max_steps) to the model's validation metrics (the
+    results folder's ``meta.json``)."""
+    envs = envs_in(df)
+    models = models or {}
+    cols = ["Env", "Training steps", "RWM SR", "RWM hard", "Oracle SR", "RWM val R² enc / int",
+            "Oracle val R² enc / int", "RWM train s", "RWM SR (published)"]
+    rows = []
+    if len(df) and "max_steps" in df:
+        long = sr_long(df, keys=("env", "method", "max_steps"), macro_over="none")
+        hard = sr_long(df, keys=("env", "method", "max_steps"), hard_only=True,
+                       macro_over="none") if "hard" in df else long.iloc[:0]
+        paper = next((r for r in pub.TABLE1 if r.key == "rwm"), None)
+
+        def cell(lg, e, m, n):
+            hit = lg[(lg["env"] == e) & (lg["method"] == m) & (lg["max_steps"] == n)]
+            return fmt(float(hit["mean"].iloc[0]), float(hit["std"].iloc[0])) if len(hit) else "-"
+
+        def r2(e, m, n):
+            v = models.get((e, m, int(n)), {})
+            a, b = v.get("val/r2_enc"), v.get("val/r2_int")
+            return "-" if a is None else f"{a:.2f} / {b:.2f}"
+
+        for e in envs:
+            for n in sorted(int(x) for x in pd.unique(df[df["env"] == e]["max_steps"])):
+                wall = models.get((e, "rwm", n), {}).get("wall_s")
+                pv = paper.values.get(e) if paper else None
+                rows.append([env_label(e), str(n), cell(long, e, "rwm", n),
+                             cell(hard, e, "rwm", n), cell(long, e, "oracle", n),
+                             r2(e, "rwm", n), r2(e, "oracle", n),
+                             "-" if wall is None else f"{wall:.0f}",
+                             str(pv) if pv is not None else "-"])
+    notes = [AGG_NOTE.split(";")[0] + ".", _protocol_note(df)] if len(df) else []
+    notes.append("Every point is a model trained from scratch with that many optimiser steps "
+                 "(its own warmup and cosine schedule) on the same dataset; R² of the IDM's "
+                 "action blocks on the validation split, from encoded neighbours (enc) and along "
+                 "the constructed path (int). Wall times were measured on whatever machine ran "
+                 "them, possibly shared.")
+    return Table("scaling", "Scaling: SR against training steps, RWM and the state oracle",
+                 cols, [Block("Ours, measured (the paper's RWM value in the last column)", rows)],
+                 notes, "lr" + "r" * (len(cols) - 2))
+
+
+def experiment_tables(experiment: str, df: pd.DataFrame, published: bool = True,
+                      meta: dict | None = None) -> list[Table]:
+    """The tables of one experiment's rows (the report's and the terminal's); ``meta`` is the
+    results folder's meta.json (the scaling table reads its models' metrics there)."""
+    if experiment == "scaling":
+        return [scaling_spec(df, scaling_models(meta or {}))]
     if experiment == "table1":
         return [table1_spec(df, with_published=published)]
     if experiment == "table3":

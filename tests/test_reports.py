@@ -183,7 +183,7 @@ def test_report_from_fixture(built):
     assert info["heavy"] == [], f"the report imported {info['heavy']}"
     assert info["missing"] == [] and info["errors"] == []
     html = Path(info["index"]).read_text()
-    assert html.count('src="data:image/png;base64,') == 10  # 5 figures + 3 episode + 2 decode
+    assert html.count('src="data:image/png;base64,') == 11  # 6 figures + 3 episode + 2 decode
     assert 'src=""' not in html and "file://" not in html
     assert 'id="table-table1"' in html and 'id="table-published-table1"' in html
     assert 'class="published"' in html and "not our measurements" in html
@@ -191,7 +191,15 @@ def test_report_from_fixture(built):
     for word in ("fixture00000", "cpu (fixture, 2 cores)", "goal_offset", "eval cube lewm s42",
                  "data.resolution", "rwm.loss_int", "PUBLISHED", "Configs that ran"):
         assert word in html, word
-    for stem in ("table1-smoke", "table3-smoke", "closeloop-smoke", "probes-smoke"):
+    # the claims ledger opens the report; the data section names the fixture's dataset
+    assert html.index('id="claims"') < html.index('id="status"') < html.index('id="table1"')
+    ledger = html.split('id="claims"')[1].split('id="status"')[0]
+    assert "claims hold" in ledger and ">fails</span>" in ledger and ">holds</span>" in ledger
+    for word in ("RWM is above LeWM (CEM) on Cube, Reacher and TwoRoom", "pusht_expert",
+                 "block 31 px", "Starts already solved", "state oracle", "Scaling"):
+        assert word in html, word
+    for stem in ("table1-smoke", "table3-smoke", "closeloop-smoke", "probes-smoke",
+                 "scaling-smoke"):
         for ext in ("md", "tex", "html"):
             assert (out / f"{stem}.{ext}").stat().st_size > 0
     assert len(list(out.glob("*.png"))) >= 8
