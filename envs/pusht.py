@@ -488,34 +488,40 @@ class PushTExpertPolicy(CollectPolicy):
       minus ``dist_cost`` per 100 px of repositioning, plus a small bonus for keeping the
       current contact;
     - at the contact (within ``push_tol`` px of the pre-contact point, one agent radius + 2 px
-      out along the normal) it pushes along the inward normal at ``push_speed``, steering back
-      onto the contact as the agent slides along the frictionless edge; elsewhere it moves there
-      at up to ``max_move``, going around the block on a circle of ``around_radius`` px about
-      its centre of gravity when the straight way would touch it;
+      out along the normal) it pushes along the inward normal at ``push_speed`` (slowing down to
+      ``slow_min`` of it within ``slow_radius`` of pose error from the target, as a person
+      does), steering back onto the contact as the agent slides along the frictionless edge;
+      elsewhere it moves there at up to ``max_move``, going around the block on a circle of
+      ``around_radius`` px about its centre of gravity when the straight way would touch it;
     - AR(1) noise ``n_t = rho n_{t-1} + sqrt(1 - rho^2) sigma eps_t`` (``noise_std`` sigma,
       ``noise_corr`` rho) is added to every action; the PD target is kept inside the arena.
 
-    With the defaults, 20 episodes x 200 steps give actions with std 0.19 per axis and lag-1
-    autocorrelation 0.8, the agent in contact with the block on about half of the steps, and the
-    block moving about 50 px and 0.5 rad per 25 steps.
+    The defaults were chosen by measurement (the state oracle's SR on 25-step goals, see
+    PROTOCOL.md and the fidelity notes): a person pushes carefully, so pushes are slow and
+    contacts are kept for a while; faster, twitchier pushing makes the 25-step goals far and
+    curved (the oracle fell from ~55 % to 11 % at 2.5x the push speed and 3x the contact
+    switching). With the defaults, 200 episodes x 200 steps give actions with std 0.16 per axis
+    and lag-1 autocorrelation 0.8, and the block moves about 32 px and 0.42 rad per 25 steps
+    (a human PushT demonstration moves the T ~110 px and ~pi/2 rad in ~125 steps, i.e. ~22 px
+    and 0.3 rad per 25 steps).
     """
 
     name = "pusht_expert"
 
     def __init__(
         self,
-        noise_std: float = 0.08,
+        noise_std: float = 0.1,
         noise_corr: float = 0.8,
-        max_move: float = 0.3,
-        push_speed: float = 0.25,
+        max_move: float = 0.4,
+        push_speed: float = 0.1,
         push_tol: float = 12.0,
-        replan_every: int = 4,
+        replan_every: int = 12,
         target_radius: float = 120.0,
         target_steps: int = 150,
         rot_weight: float = 1.0,
-        dist_cost: float = 0.3,
+        dist_cost: float = 0.8,
         around_radius: float = 95.0,
-        slow_radius: float = 0.0,
+        slow_radius: float = 80.0,
         slow_min: float = 0.3,
     ):
         self.noise_std, self.noise_corr = float(noise_std), float(noise_corr)

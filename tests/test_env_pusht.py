@@ -318,6 +318,6 @@ def test_expert_pushes_the_block_toward_its_targets_with_anchor_sized_actions():
         assert np.corrcoef(actions[1:, i][same], actions[:-1, i][same])[0, 1] > 0.5
     stats = block_motion_stats(np.array(states), episode)
     assert stats["moving_fraction"] > 0.35, stats
-    assert stats["mean_disp_px_25"] > 20.0 and stats["mean_rot_rad_25"] > 0.15, stats
+    assert stats["mean_disp_px_25"] > 10.0 and stats["mean_rot_rad_25"] > 0.15, stats
     # purposeful: on average the pose error to a target at least halves during its phase
     assert np.mean(progress) < 0.5, progress
