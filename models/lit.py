@@ -38,6 +38,56 @@ class R2:
         return float(1 - self.sse.sum() / sst.sum().clamp_min(1e-8))
 
 
+class LinearStateProbe:
+    """A linear (ridge) probe of the state from z, refitted at every validation: half of the
+    validation samples fit it, the other half measure it. Reports R^2 over the probe state
+    (angles as cos/sin) and, where the env has angles, their RMSE in rad: a cheap running view
+    of how much of the state the encoder keeps (issue: Reacher's joint-angle RMSE)."""
+
+    MAX = 4096
+
+    def __init__(self, angles: tuple[int, ...] = ()):
+        self.angles = tuple(angles)
+        self.reset()
+
+    def reset(self):
+        self.z, self.s = [], []
+
+    def update(self, z: torch.Tensor, s: torch.Tensor):
+        if sum(len(x) for x in self.z) < self.MAX:
+            self.z.append(z.detach().float().cpu())
+            self.s.append(s.detach().double().cpu())
+
+    def _targets(self, s: torch.Tensor) -> torch.Tensor:
+        lin = [i for i in range(s.shape[1]) if i not in self.angles]
+        parts = [s[:, lin]] + ([torch.cos(s[:, list(self.angles)]),
+                                torch.sin(s[:, list(self.angles)])] if self.angles else [])
+        return torch.cat(parts, 1)
+
+    def compute(self) -> dict[str, float]:
+        if not self.z:
+            return {}
+        z, s = torch.cat(self.z).double(), torch.cat(self.s)
+        n = len(z) // 2
+        if n < 8:
+            return {}
+        y = self._targets(s)
+        x = torch.cat([z, torch.ones(len(z), 1, dtype=z.dtype)], 1)
+        xa, ya, xb, yb = x[:n], y[:n], x[n:], y[n:]
+        mu, sd = ya.mean(0), ya.std(0).clamp_min(1e-8)
+        a = xa.T @ xa + 1e-3 * len(xa) * torch.eye(x.shape[1], dtype=x.dtype)
+        w = torch.linalg.solve(a, xa.T @ ((ya - mu) / sd))
+        pred = (xb @ w) * sd + mu
+        r2 = 1 - ((pred - yb) ** 2).sum(0) / ((yb - yb.mean(0)) ** 2).sum(0).clamp_min(1e-8)
+        out = {"val/state_r2": float(r2.mean())}
+        if self.angles:
+            k = len(self.angles)
+            ang = torch.atan2(pred[:, -k:], pred[:, -2 * k:-k])
+            err = torch.remainder(ang - s[n:, list(self.angles)] + torch.pi, 2 * torch.pi) - torch.pi
+            out["val/angle_rmse"] = float(err.pow(2).mean().sqrt())
+        return out
+
+
 class WorldModelModule(L.LightningModule):
     """Common parts: the encoder, action statistics, AdamW + linear warmup + cosine.
 
@@ -104,7 +154,17 @@ class WorldModelModule(L.LightningModule):
         of the model this method trains on, see ``models.methods.Method.trains_on``; ``dm``:
         the DataModule it will train on, for modules whose shape or fixed statistics depend on
         the data)."""
-        return cls(**kwargs)
+        module = cls(**kwargs)
+        module.track_state(dm)
+        return module
+
+    def track_state(self, dm) -> None:
+        """Track a linear state probe at every validation (the env's angles from its spec)."""
+        if dm is None:
+            return
+        from envs import env_spec
+
+        self.state_probe = LinearStateProbe(tuple(env_spec(dm.ds.env).probe_angles))
 
 
 def segment_lengths(cfg: RWMConfig, n: int, device) -> torch.Tensor | None:
@@ -150,10 +210,14 @@ class RWMModule(WorldModelModule):
     def on_validation_epoch_start(self):
         self._r2_enc.reset()
         self._r2_int.reset()
+        if getattr(self, "state_probe", None) is not None:
+            self.state_probe.reset()
 
     def validation_step(self, batch, batch_idx):
         m = self.mcfg
         z = self.encode(batch["frames"])
+        if getattr(self, "state_probe", None) is not None and "probe" in batch:
+            self.state_probe.update(z[:, m.history - 1], batch["probe"][:, m.history - 1])
         # all three terms are always measured on validation, whichever are trained
         out = rwm_losses(z, batch["actions"], self.idm, history=m.history)
         self._r2_enc.update(out.pred_enc, batch["actions"])
@@ -165,3 +229,6 @@ class RWMModule(WorldModelModule):
     def on_validation_epoch_end(self):
         self.log("val/r2_enc", self._r2_enc.compute())
         self.log("val/r2_int", self._r2_int.compute())
+        if getattr(self, "state_probe", None) is not None:
+            for k, v in self.state_probe.compute().items():
+                self.log(k, v)

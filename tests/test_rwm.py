@@ -207,3 +207,20 @@ def test_variable_lengths_mask_the_steps_beyond_each_path():
     first = ((fixed.pred_enc[:, 0] - acts[:, 0]) ** 2).mean()
     torch.testing.assert_close(short.int, first)
     assert short.consist == 0
+
+
+def test_linear_state_probe_measures_what_the_latent_keeps():
+    from models.lit import LinearStateProbe
+
+    g = torch.Generator().manual_seed(0)
+    s = torch.stack([torch.rand(2000, generator=g) * 10,
+                     (torch.rand(2000, generator=g) * 2 - 1) * torch.pi], 1).double()  # x, angle
+    good = torch.stack([s[:, 0], torch.cos(s[:, 1]), torch.sin(s[:, 1])], 1).float()
+    probe = LinearStateProbe(angles=(1,))
+    probe.update(good @ torch.randn(3, 8, generator=g), s)  # a linear image of the state
+    out = probe.compute()
+    assert out["val/state_r2"] > 0.99 and out["val/angle_rmse"] < 0.05
+    probe.reset()
+    probe.update(torch.randn(2000, 8, generator=g), s)  # nothing of the state
+    out = probe.compute()
+    assert out["val/state_r2"] < 0.05 and out["val/angle_rmse"] > 1.0
