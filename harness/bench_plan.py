@@ -7,6 +7,14 @@ a batch of 1 episode and of ``episodes_batch`` episodes this measures the wall t
 by the env steps that call's plan executes (the length of the returned action sequence: RWM
 ``plan.h``, LeWM ``cem_receding * frame_skip``, GC-IDM 1). Ratios are against RWM at the same
 batch size, measured in the same process.
+
+The calls are the successive replans of one batch of episodes, as the evaluator makes them: the
+warm-up call is the episodes' first replan (env step 0) and each timed call the next one
+(``plan.h`` env steps later), with one new frame per episode, the same goal, and the history
+frames the evaluator would pass (frames of earlier steps). The path length stays that of the
+first replan (the longest). A planner that keeps per-episode latents (RWM) therefore encodes one
+frame per episode per timed call; the row "episode start" times RWM's first replan, where every
+frame and the goal are new.
 """
 
 from __future__ import annotations
@@ -20,27 +28,45 @@ from rich.console import Console
 from rich.table import Table
 
 from harness.config import Config, to_dict
-from models.planners import PlanContext
+from models.planners import PlanContext, new_episode_ids
 
 console = Console()
 if not console.is_terminal:  # piped or captured: rich would wrap the table at 80 columns
     console = Console(width=120)
 
 
-def _context(cfg: Config, n: int, history: int, a_low, a_high, noop, rng) -> PlanContext:
-    """A PlanContext of ``n`` episodes with random images, at the start of an episode."""
-    res = cfg.data.resolution
+def _replans(cfg: Config, n: int, history: int, count: int, a_low, a_high, noop, rng
+             ) -> list[PlanContext]:
+    """The first ``count`` replans of ``n`` new episodes with random frames: replan r is at env
+    step r * plan.h, with the frames the evaluator stores (replan steps and multiples of
+    frame_skip) and passes (the newest stored frame at or before each history step)."""
+    res, fs, h = cfg.data.resolution, cfg.model.frame_skip, cfg.plan.h
+    ids = new_episode_ids(n)
+    frames: dict[int, np.ndarray] = {}  # env step -> (n, H, W, 3)
 
-    def img(*lead):
-        return rng.integers(0, 256, (*lead, res, res, 3), dtype=np.uint8)
+    def frame(step: int) -> np.ndarray:
+        if step not in frames:
+            frames[step] = rng.integers(0, 256, (n, res, res, 3), dtype=np.uint8)
+        return frames[step]
 
-    return PlanContext(
-        pixels=img(n), history=img(n, max(0, history - 1)), goal=img(n),
-        steps_to_goal=np.full(n, cfg.eval.goal_offset), steps_left=np.full(n, cfg.eval.budget),
-        state=np.zeros((n, 1), np.float32), goal_state=np.zeros((n, 1), np.float32),
-        probe=np.zeros((n, 1), np.float32), probe_history=np.zeros((n, max(0, history - 1), 1)),
-        goal_probe=np.zeros((n, 1), np.float32), action_low=a_low, action_high=a_high, noop=noop,
-    )
+    goal, out = frame(-1), []
+    for r in range(count):
+        t = r * h
+        stored = sorted({*(r2 * h for r2 in range(r + 1)), *range(0, t + 1, fs)})
+        hist = [max(s for s in stored if s <= max(0, t - (history - 1 - m) * fs))
+                for m in range(history - 1)]
+        out.append(PlanContext(
+            pixels=frame(t), goal=goal,
+            history=np.stack([frame(s) for s in hist], 1) if hist else
+            np.zeros((n, 0, res, res, 3), np.uint8),
+            steps_to_goal=np.full(n, cfg.eval.goal_offset), steps_left=np.full(n, cfg.eval.budget),
+            state=np.zeros((n, 1), np.float32), goal_state=np.zeros((n, 1), np.float32),
+            probe=np.zeros((n, 1), np.float32), probe_history=np.zeros((n, len(hist), 1)),
+            goal_probe=np.zeros((n, 1), np.float32), action_low=a_low, action_high=a_high,
+            noop=noop, episode=ids, step=np.full(n, t),
+            history_steps=np.tile(np.array(hist, np.int64), (n, 1)),
+        ))
+    return out
 
 
 def _planners(cfg: Config, action_dim: int, device: str) -> list[tuple[str, object]]:
@@ -63,14 +89,14 @@ def _planners(cfg: Config, action_dim: int, device: str) -> list[tuple[str, obje
     ]
 
 
-def _time(planner, ctx: PlanContext, repeats: int, device: str) -> tuple[float, float, int]:
+def _time(planner, contexts: list[PlanContext], device: str) -> tuple[float, float, int]:
     """(median wall seconds per plan call, median process CPU seconds per call, env steps the
-    plan executes). CPU time is the robust figure on a shared machine with one torch thread;
-    wall time is the latency."""
+    plan executes) over ``contexts[1:]``, after a warm-up call on ``contexts[0]``. CPU time is
+    the robust figure on a shared machine with one torch thread; wall time is the latency."""
     sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
-    steps = int(np.asarray(planner.plan(ctx)).shape[1])  # warm-up
+    steps = int(np.asarray(planner.plan(contexts[0])).shape[1])  # warm-up
     wall, cpu = [], []
-    for _ in range(max(1, repeats)):
+    for ctx in contexts[1:]:
         sync()
         t0, c0 = time.perf_counter(), time.process_time()
         planner.plan(ctx)
@@ -95,14 +121,20 @@ def bench_plan(cfg: Config, episodes_batch: int = 10, repeats: int = 5,
     noop, action_dim = e.noop_action(), int(np.prod(e.action_space.shape))
     e.close()
     planners = _planners(cfg, action_dim, device)
+    rwm_label, rwm = planners[0]
+    planners.insert(1, (f"{rwm_label}, episode start", rwm))
     rng = np.random.default_rng(0)
     rows: list[dict] = []
     for n in sorted({1, max(1, episodes_batch)}):
         base = None
         for label, planner in planners:
-            ctx = _context(cfg, n, planner.history, a_low, a_high, noop, rng)
-            with torch.inference_mode():
-                sec, cpu, steps = _time(planner, ctx, repeats, device)
+            if label.endswith("episode start"):  # new episodes at every call: nothing cached
+                ctxs = [_replans(cfg, n, planner.history, 1, a_low, a_high, noop, rng)[0]
+                        for _ in range(max(1, repeats) + 1)]
+            else:
+                ctxs = _replans(cfg, n, planner.history, max(1, repeats) + 1, a_low, a_high,
+                                noop, rng)
+            sec, cpu, steps = _time(planner, ctxs, device)
             per_step = sec / steps
             if base is None:
                 base = (sec, per_step)
@@ -129,10 +161,13 @@ def bench_plan(cfg: Config, episodes_batch: int = 10, repeats: int = 5,
                   f"{r['replan_x_rwm']:.1f}x", f"{r['env_step_x_rwm']:.1f}x",
                   f"{r['episodes_per_s']:.2f}")
     console.print(t)
-    console.print("ms/env step = ms/replan / env steps the replan executes (for the whole batch "
-                  "of episodes); episodes/s = planning only, budget env steps per episode; ratios (of "
-                  "wall time) against RWM at the same batch size; cpu "
-                  "ms = process CPU time (all threads), the robust figure on a busy machine.")
+    console.print("Each timed call is the next replan of the same episodes (one new frame per "
+                  "episode; RWM keeps the latents of earlier frames and the goal); RWM's "
+                  "episode start = its first replan, every frame new. ms/env step = ms/replan / "
+                  "env steps the replan executes (for the whole batch of episodes); episodes/s = "
+                  "planning only, budget env steps per episode; ratios (of wall time) against "
+                  "RWM at the same batch size; cpu ms = process CPU time (all threads), the "
+                  "robust figure on a busy machine.")
     if runs is not None:
         from envs.files import write_json
 

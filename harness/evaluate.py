@@ -6,7 +6,9 @@ steps later (rendered as the goal image). The planner acts for at most ``budget`
 success if the env's success test holds after any executed step. Episodes of a batch run in
 parallel environments with the planner (and its encoder) batched across them.
 
-The evaluator never shares mutable state with the planner: each call gets a fresh PlanContext.
+The evaluator never shares mutable state with the planner: each call gets a fresh PlanContext,
+which names its episodes (ids never reused in the process) and the env step of every frame it
+carries, so that a planner can keep what it computed for an episode's frames between replans.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from harness.config import EvalConfig
-from models.planners import PlanContext
+from models.planners import PlanContext, new_episode_ids
 
 
 def sample_starts(ds, ev: EvalConfig, eval_seed: int, episodes: np.ndarray | None = None
@@ -62,6 +64,7 @@ def run_episodes(env_name: str, planner, starts: np.ndarray, goals: np.ndarray, 
         t0 = time.perf_counter()
         idx = list(range(b0, min(b0 + len(envs), len(starts))))
         n = len(idx)
+        episode_ids = new_episode_ids(n)
         goal_imgs = []
         for env, i in zip(envs, idx):
             env.reset(options={"state": starts[i], "goal_state": goals[i]})
@@ -80,15 +83,18 @@ def run_episodes(env_name: str, planner, starts: np.ndarray, goals: np.ndarray, 
                     frames[j][t] = envs[j].render().copy()
                     probes[j][t] = envs[j].probe_state().copy()
             hist_t = [max(0, t - (k - 1 - m) * fs) for m in range(k - 1)]  # oldest first
+            # the newest stored frame at or before each history step (step 0 is always stored)
+            hist_steps = np.array([[max(s for s in frames[j] if s <= ht) for ht in hist_t]
+                                   for j in act], np.int64).reshape(len(act), k - 1)
             empty = np.zeros((0, resolution, resolution, 3), np.uint8)
             history = np.stack([  # (n_active, k-1, H, W, 3)
-                np.stack([_frame_at(frames[j], s, envs[j]) for s in hist_t]) if hist_t else empty
-                for j in act
+                np.stack([frames[j][s] for s in row]) if k > 1 else empty
+                for j, row in zip(act, hist_steps)
             ])
             p_dim = goal_probes.shape[1]
             probe_history = np.stack([  # (n_active, k-1, P)
-                np.stack([_at(probes[j], s) for s in hist_t]) if hist_t else np.zeros((0, p_dim))
-                for j in act
+                np.stack([probes[j][s] for s in row]) if k > 1 else np.zeros((0, p_dim))
+                for j, row in zip(act, hist_steps)
             ])
             ctx = PlanContext(
                 pixels=np.stack([frames[j][t] for j in act]),
@@ -102,6 +108,7 @@ def run_episodes(env_name: str, planner, starts: np.ndarray, goals: np.ndarray, 
                 probe_history=probe_history,
                 goal_probe=goal_probes[act],
                 action_low=a_low, action_high=a_high, noop=noop,
+                episode=episode_ids[act], step=np.full(len(act), t), history_steps=hist_steps,
             )
             actions = np.asarray(planner.plan(ctx))  # (len(act), T, A)
             steps = max(1, min(actions.shape[1], budget - t))
@@ -133,19 +140,6 @@ def run_episodes(env_name: str, planner, starts: np.ndarray, goals: np.ndarray, 
     for env in envs:
         env.close()
     return results
-
-
-def _at(values: dict, t: int) -> np.ndarray:
-    """The stored value at env step t, or the newest one before it."""
-    return values[t] if t in values else values[max(s for s in values if s <= t)]
-
-
-def _frame_at(frames: dict, t: int, env) -> np.ndarray:
-    """The stored frame at env step t, or the newest one before it."""
-    if t in frames:
-        return frames[t]
-    earlier = [s for s in frames if s <= t]
-    return frames[max(earlier)] if earlier else env.render()
 
 
 def write_strip(path: Path, episodes: list[list[np.ndarray]], successes: list[bool]) -> None:

@@ -2,10 +2,17 @@
 
 The evaluator calls ``planner.plan(ctx)`` at each replan with a batch of episodes and executes the
 returned actions (all of them, or until success or the budget ends) before calling it again.
+
+The context names its episodes (``episode``, ids that an evaluator never reuses in a process) and
+the env step of every frame it carries, so a planner may keep per-episode work between replans:
+:class:`PathPlanner` encodes each frame and goal once, then reads the latents of the history and
+the goal from its cache (a replan encodes one new frame).
 """
 
 from __future__ import annotations
 
+import copy
+import itertools
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
@@ -33,6 +40,20 @@ class PlanContext:
     action_low: np.ndarray  # (A,)
     action_high: np.ndarray  # (A,)
     noop: np.ndarray  # (A,) the action that holds still
+    episode: np.ndarray | None = None
+    """(N,) ids of the episodes (:func:`new_episode_ids`: never reused in a process); None when
+    the caller names none, and then a planner keeps nothing between calls."""
+    step: np.ndarray | None = None  # (N,) env step of the current frame (of ``pixels``/``probe``)
+    history_steps: np.ndarray | None = None  # (N, k-1) env step of each history frame
+
+
+_episode_ids = itertools.count()
+
+
+def new_episode_ids(n: int) -> np.ndarray:
+    """``n`` episode ids that no earlier call in this process returned (for ``PlanContext.episode``:
+    a planner may cache what it computed for an episode under its id)."""
+    return np.array([next(_episode_ids) for _ in range(n)], np.int64)
 
 
 class Planner(Protocol):
@@ -93,48 +114,98 @@ class PathPlanner:
     states for the state oracle (``source="probe"``); ``decode(hist (N, H, k, D), nxt (N, H, D))
     -> (N, H, fs, A)`` raw action blocks (the IDM, unstandardised). The path to the goal has H
     model steps; its first ``h`` env steps are executed, then the planner is called again.
+
+    With ``cache`` (the default) and a context that names its episodes, each observation is
+    encoded once: the latents of a goal and of every frame are kept under (episode id, env step)
+    until a call no longer names that episode, so a replan encodes only its new frames (one per
+    episode when the history frames were current frames at earlier replans). The encoder is
+    per-sample (GroupNorm, an eval-mode latent norm), so the actions are those of encoding
+    everything at every call, to float tolerance (tests/test_planner_cache.py).
     """
 
     name = "rwm"
+    GOAL = -1
+    """The cache's step key of an episode's goal (env steps are >= 0)."""
 
     def __init__(self, encode: Callable, decode: Callable, *, frame_skip: int, history: int,
-                 h: int = 5, horizon: int = 0, source: str = "pixels"):
+                 h: int = 5, horizon: int = 0, source: str = "pixels", cache: bool = True):
         if source not in ("pixels", "probe"):
             raise ValueError(f"source must be pixels or probe, not {source!r}")
         self.encode, self.decode, self.source = encode, decode, source
         self.frame_skip, self.history, self.h, self.horizon = frame_skip, history, h, horizon
+        self.cache = cache
+        self._latent: dict[tuple[int, int], torch.Tensor] = {}  # (episode, step) -> (D,)
+        self._episodes: set[int] = set()
 
     def _observations(self, ctx: PlanContext):
         if self.source == "probe":
             return ctx.probe, ctx.probe_history, ctx.goal_probe
         return ctx.pixels, ctx.history, ctx.goal
 
-    @torch.no_grad()
-    def plan(self, ctx: PlanContext) -> np.ndarray:
-        n, k = len(ctx.pixels), self.history
+    def _latents(self, ctx: PlanContext):
+        """(z_t (N, D), z_h (N, k-1, D), z_g (N, D)) of the context."""
         cur, history, goal = self._observations(ctx)
-        z_t = self.encode(cur)  # (N, D)
-        z_g = self.encode(goal)  # (N, D)
-        if k > 1:
-            hist = history.reshape(-1, *history.shape[2:])
-            z_h = self.encode(hist).reshape(n, k - 1, -1)  # (N, k-1, D)
-        else:
-            z_h = z_t[:, :0]
+        n, k = len(cur), self.history
+        if not self.cache or ctx.episode is None or ctx.step is None \
+                or ctx.history_steps is None:  # everything, in one encoder call
+            z = self.encode(np.concatenate([cur, goal, history.reshape(-1, *cur.shape[1:])]))
+            return z[:n], z[2 * n:].reshape(n, k - 1, z.shape[-1]), z[n:2 * n]
+        eps = ctx.episode.tolist()
+        if not self._episodes.issuperset(eps) or len(self._episodes) > len(eps):
+            live = set(eps)  # a new batch, or finished episodes: forget the others
+            self._latent = {key: z for key, z in self._latent.items() if key[0] in live}
+            self._episodes = live
+        steps = np.asarray(ctx.step).tolist()
+        hsteps = np.asarray(ctx.history_steps).tolist()  # (N, k-1)
+        keys = [(e, s) for e, s in zip(eps, steps)] + [(e, self.GOAL) for e in eps] + \
+               [(e, s) for e, row in zip(eps, hsteps) for s in row]
+        cache = self._latent
+        missing: dict[tuple[int, int], int] = {}  # key -> its index in keys
+        for i, key in enumerate(keys):
+            if key not in cache and key not in missing:
+                missing[key] = i
+        if missing:
+            obs = []
+            for i in missing.values():
+                if i < n:
+                    obs.append(cur[i])
+                elif i < 2 * n:
+                    obs.append(goal[i - n])
+                else:
+                    j, m = divmod(i - 2 * n, k - 1)
+                    obs.append(history[j, m])
+            z_new = self.encode(np.stack(obs))
+            for key, z in zip(missing, z_new):
+                cache[key] = z
+        z = torch.stack([cache[key] for key in keys])  # (N + N + N(k-1), D)
+        return z[:n], z[2 * n:].reshape(n, k - 1, z.shape[-1]), z[n:2 * n]
+
+    def plan(self, ctx: PlanContext) -> np.ndarray:
+        with torch.inference_mode():
+            return self._plan(ctx)
+
+    def _plan(self, ctx: PlanContext) -> np.ndarray:
+        k = self.history
+        z_t, z_h, z_g = self._latents(ctx)  # (N, D), (N, k-1, D), (N, D)
         H = path_horizon(ctx.steps_to_goal, self.frame_skip, self.horizon, self.h)
-        out = np.zeros((n, self.h, len(ctx.action_low)), np.float32)
-        lengths = np.zeros(n, np.int64)
-        for hval in np.unique(H):  # episodes of a batch usually share H
-            sel = np.flatnonzero(H == hval)
-            path = construct(z_t[sel], z_g[sel], int(hval))  # (n, H+1, D)
-            seq = torch.cat([z_h[sel], path], 1)
-            hist, nxt = idm_windows(seq, k)  # (n, H, k, D), (n, H, D)
+        # episodes of a batch usually share H: one IDM call per distinct H
+        groups = [slice(None)] if (H == H[0]).all() else \
+            [np.flatnonzero(H == v) for v in np.unique(H)]
+        parts = []
+        for sel in groups:
+            path = construct(z_t[sel], z_g[sel], int(H[sel][0]))  # (n, H+1, D)
+            hist, nxt = idm_windows(torch.cat([z_h[sel], path], 1), k)  # (n, H, k, D), (n, H, D)
             blocks = self.decode(hist, nxt)  # (n, H, fs, A)
-            acts = np.asarray(blocks, np.float32).reshape(len(sel), -1, blocks.shape[-1])
-            m = min(self.h, acts.shape[1])
-            out[sel, :m] = acts[:, :m]
-            lengths[sel] = m
-        m = int(lengths.min())
-        return np.clip(out[:, :m], ctx.action_low, ctx.action_high)
+            acts = np.asarray(blocks, np.float32).reshape(len(blocks), -1, blocks.shape[-1])
+            parts.append((sel, acts[:, :self.h]))
+        m = min(a.shape[1] for _, a in parts)  # every episode gets the same number of actions
+        if len(parts) == 1:
+            out = parts[0][1]
+        else:
+            out = np.empty((len(H), m, parts[0][1].shape[-1]), np.float32)
+            for sel, a in parts:
+                out[sel] = a[:, :m]
+        return np.clip(out, ctx.action_low, ctx.action_high)
 
 
 def reference_planner(name: str, *, frame_skip: int, seed: int = 0):
@@ -151,9 +222,10 @@ def rwm_planner(module, plan, *, seed: int = 0, device: str | torch.device = "cp
     """The PathPlanner of a trained RWM module with ``plan.h`` and ``plan.horizon`` (the
     planner is deterministic: ``seed`` is not used)."""
     module = module.to(device).eval()
+    encoder = planning_encoder(module.encoder)
 
     def encode(pixels):
-        return module.encode(torch.from_numpy(np.ascontiguousarray(pixels)).to(device)).float()
+        return encoder(torch.from_numpy(np.ascontiguousarray(pixels)).to(device)).float()
 
     def decode(hist, nxt):
         blocks = module.idm(hist, nxt)  # (N, H, fs*A) standardised
@@ -162,3 +234,12 @@ def rwm_planner(module, plan, *, seed: int = 0, device: str | torch.device = "cp
     m = module.mcfg
     return PathPlanner(encode, decode, frame_skip=m.frame_skip, history=m.history, h=plan.h,
                        horizon=plan.horizon)
+
+
+def planning_encoder(encoder: torch.nn.Module) -> torch.nn.Module:
+    """A copy of an image encoder for planning: eval mode, weights in the channels-last layout.
+    Frames arrive as uint8 (N, H, W, 3), which the encoder permutes to (N, 3, H, W) without a
+    copy, so the input is channels-last already; with weights in the same layout oneDNN runs
+    each convolution without converting it (one 64 px frame, quick CNN, one thread: 0.65 ->
+    0.45 ms). The numbers are those of ``encoder``, to float tolerance."""
+    return copy.deepcopy(encoder).eval().to(memory_format=torch.channels_last)
