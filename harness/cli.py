@@ -261,10 +261,11 @@ def sweep_cmd(
     runs: RunsOpt = None,
     list_: Annotated[bool, typer.Option("--list", help="List the studies and exit.")] = False,
 ):
-    """Run an Optuna study over the pipeline; rerunning the same command continues it."""
-    from harness.cli_sweep import print_summary
+    """Run an Optuna study over the pipeline; rerunning the same command continues it. Exit
+    code 1 when the study did not reach its target (the reasons are printed), 130 / 143 when
+    Ctrl-C / SIGTERM stopped it."""
+    from harness.cli_sweep import run as run_study
     from sweeps.studies import STUDIES, get_study
-    from sweeps.worker import run_sweep
 
     if list_:
         for s in STUDIES.values():
@@ -275,10 +276,13 @@ def sweep_cmd(
         return
     if preset not in PRESETS:
         raise UsageError(f"unknown preset {preset!r}; choose from {', '.join(PRESETS)}")
+    if workers < 1:
+        raise UsageError(f"--workers must be >= 1, got {workers}")
     get_study(study)  # unknown or bad study: one line, exit 2
-    res = run_sweep(study, preset=preset, n_trials=n_trials, storage=storage, workers=workers,
-                    runs=_runs(runs), envs=env, overrides=list(set_ or []))
-    print_summary(res)
+    code = run_study(study=study, preset=preset, n_trials=n_trials, storage=storage,
+                     workers=workers, runs=_runs(runs), envs=env, overrides=list(set_ or []))
+    if code:
+        raise typer.Exit(code)
 
 
 @app.command("report")

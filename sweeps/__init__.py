@@ -5,7 +5,9 @@
 - :mod:`sweeps.objective`: the objective, the evaluation SR of cells built in-process by
   ``harness.scheduler.build`` (cached datasets and checkpoints are reused);
 - :mod:`sweeps.storage`: the embedded journal-file storage, or an RDB URL for many machines;
-- :mod:`sweeps.worker`: ``run_sweep`` (create once, recover, K worker processes, resume).
+- :mod:`sweeps.worker`: ``run_sweep`` (create once, recover dead workers' trials, K worker
+  processes that take trials until the target is reached, SIGTERM, a result that says why not);
+- :mod:`sweeps.progress`: what a running sweep shows (trials, stages, ETAs, the best value).
 
 Importing this package imports nothing heavy (no optuna, no torch).
 """

@@ -11,13 +11,16 @@ its first attempt finished. Trials of parallel workers that need the same artifa
 stage's lock rather than build it twice.
 
 Per-trial user attrs: ``overrides`` and ``cells`` (env, seed, SR, hard-goal SR, model and eval
-folders and their config hashes) and ``sr_per_seed`` (macro SR after each seed).
+folders and their config hashes) and ``sr_per_seed`` (macro SR after each seed); for the sweep's
+progress view (:mod:`sweeps.progress`) ``stages`` (the kinds of the stages left to build when
+the trial started), ``stage`` (the one running) and ``stage_s`` (seconds of each finished one).
 """
 
 from __future__ import annotations
 
 import math
 import os
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar
@@ -58,7 +61,8 @@ class Objective:
         import pandas as pd
 
         from harness.runs import eval_key, model_dir, model_key
-        from harness.scheduler import build
+        from harness.scheduler import cell_jobs, merge
+        from harness.stages import is_done
 
         runs, method = Path(self.runs), self.study.method
         params = self.study.suggest(trial)
@@ -66,13 +70,18 @@ class Objective:
         seeds = self.study.train_seeds(params, cfgs[self.envs[0]])
         trial.set_user_attr("overrides", list(self.overrides) + self.study.overrides(params))
         trial.set_user_attr("train_seeds", seeds)
+        plan = merge([j for seed in seeds for cfg in cfgs.values()
+                      for j in cell_jobs(cfg, method, seed, runs, "eval")])
+        plan = [j for j in plan if not is_done(j.kind, j.folder)]
+        trial.set_user_attr("stages", [j.kind for j in plan])
+        progress = _StageLog(trial, plan)
         cells: list[dict[str, Any]] = []
         per_seed: list[float] = []
         sr_so_far = math.nan
         for i, seed in enumerate(seeds):
             srs = []
             for env, cfg in cfgs.items():
-                edir = build(cfg, method, seed, runs, "eval")
+                edir = progress.build(cell_jobs(cfg, method, seed, runs, "eval"), runs)
                 mdir = model_dir(cfg, method, seed, runs)
                 sr, sr_hard = cell_sr(pd.read_parquet(edir / "episodes.parquet",
                                                       columns=["eval_seed", "success", "hard"]))
@@ -90,6 +99,39 @@ class Objective:
                 raise optuna.TrialPruned(f"SR {sr_so_far:.1f} after {i + 1} of {len(seeds)} "
                                          f"seeds is below the median")
         return sr_so_far
+
+
+class _StageLog:
+    """Builds a cell's jobs in this process, one stage at a time (what
+    ``harness.scheduler.build`` does), and tells the trial which stage runs and how long each
+    took (the ``stage`` and ``stage_s`` user attrs)."""
+
+    def __init__(self, trial, plan):
+        self.trial = trial
+        self.index = {j.folder: i for i, j in enumerate(plan)}
+        self.times: list[tuple[str, float]] = []
+
+    def build(self, jobs, runs: Path) -> Path:
+        from harness.scheduler import StageFailed
+        from harness.stages import is_done, run_stage
+
+        for j in jobs:
+            if is_done(j.kind, j.folder):
+                continue
+            c = j.cfg
+            self.trial.set_user_attr("stage", {
+                "label": j.label(), "kind": j.kind, "folder": str(j.folder),
+                "index": self.index.get(j.folder, 0), "started": time.time(),
+                "steps": c.train.max_steps if j.kind == "train" and c.train.epochs == 0
+                else None, "seeds": len(c.eval.eval_seeds) if j.kind == "eval" else None})
+            t0 = time.perf_counter()
+            try:
+                run_stage(j.kind, c, j.method, j.seed, runs)
+            except Exception as e:
+                raise StageFailed(f"{j.label()}: {type(e).__name__}: {e}") from e
+            self.times.append((j.kind, round(time.perf_counter() - t0, 1)))
+            self.trial.set_user_attr("stage_s", self.times)
+        return jobs[-1].folder
 
 
 def make_objective(study: Study, preset: str, envs, runs: Path, overrides=()) -> Objective:

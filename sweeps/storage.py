@@ -5,7 +5,8 @@
   several worker processes of one machine (or of several, on a shared filesystem) can use it.
 - ``--storage URL``: an RDB (``postgresql://``, ``mysql://``, ``sqlite:///``) so that workers on
   many machines share one study; Optuna's heartbeat marks a trial of a dead worker FAIL after
-  GRACE_S seconds and re-queues it (RetryFailedTrialCallback), wherever the worker ran.
+  GRACE_S seconds and re-queues it (RetryHeartbeatStaleTrialCallback, formerly
+  RetryFailedTrialCallback), wherever the worker ran.
 - ``--storage PATH`` (no ``://``): a journal file at that path.
 
 The study *key* is ``<study>-<preset>``, plus a short hash when the envs or ``--set`` overrides
@@ -32,6 +33,9 @@ DRIVER_HINTS = {
 HEARTBEAT_S = 60
 """RDB heartbeat interval: a RUNNING trial without a heartbeat for GRACE_S is marked FAIL."""
 GRACE_S = 180
+MAX_RETRY = 2
+"""Times a trial lost with its worker is queued again by the retry callback (a grid point
+without a finished trial is queued again by every new ``harness sweep`` anyway)."""
 JOURNAL = "journal.log"
 
 
@@ -83,8 +87,26 @@ def is_rdb(spec: str) -> bool:
     return "://" in spec
 
 
-def open_storage(spec: str):
-    """An Optuna storage for ``spec`` (see :func:`resolve`)."""
+def retry_callback():
+    """Optuna's callback that queues a lost trial again (same params, ``failed_trial`` and
+    ``retry_history`` in its system attrs): the RDB storage calls it for heartbeat-stale
+    trials, the sweep itself for journal trials whose worker died."""
+    import warnings
+
+    import optuna
+
+    st = optuna.storages
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        if hasattr(st, "RetryHeartbeatStaleTrialCallback"):  # optuna >= 4.9
+            return st.RetryHeartbeatStaleTrialCallback(max_retry=MAX_RETRY)
+        return st.RetryFailedTrialCallback(max_retry=MAX_RETRY)
+
+
+def open_storage(spec: str, heartbeat: tuple[int, int] = (HEARTBEAT_S, GRACE_S)):
+    """An Optuna storage for ``spec`` (see :func:`resolve`); an RDB gets a heartbeat every
+    ``heartbeat[0]`` s, a trial without one for ``heartbeat[1]`` s is stale (FAIL, queued
+    again by :func:`retry_callback`)."""
     import warnings
 
     import optuna
@@ -96,13 +118,14 @@ def open_storage(spec: str):
     try:
         with warnings.catch_warnings():  # the heartbeat and its callback are marked experimental
             warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
-            if hasattr(st, "RetryHeartbeatStaleTrialCallback"):  # optuna >= 4.9
-                retry = {"heartbeat_stale_trial_callback": st.RetryHeartbeatStaleTrialCallback(2)}
-            else:
-                retry = {"failed_trial_callback": st.RetryFailedTrialCallback(max_retry=2)}
+            cb = retry_callback()
+            retry = {"heartbeat_stale_trial_callback": cb} \
+                if hasattr(st, "RetryHeartbeatStaleTrialCallback") \
+                else {"failed_trial_callback": cb}
             sqlite = _scheme(spec) == "sqlite"
             kw = {"engine_kwargs": {"connect_args": {"timeout": 60}}} if sqlite else {}
-            storage = st.RDBStorage(spec, heartbeat_interval=HEARTBEAT_S, grace_period=GRACE_S,
+            interval, grace = (int(x) for x in heartbeat)
+            storage = st.RDBStorage(spec, heartbeat_interval=interval, grace_period=grace,
                                     **retry, **kw)
             if sqlite:
                 _serialize_sqlite(storage.engine)

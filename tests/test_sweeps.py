@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 import socket
 import subprocess
+import time
 
 import pytest
 
@@ -123,20 +124,29 @@ def test_two_workers_then_resume_after_a_kill(tmp_path, backend):
     st = _grid_study()
     obj = CheapObjective(st)
     url = None if backend == "journal" else f"sqlite:///{tmp_path / 'study.db'}"
-    kw = dict(preset="smoke", runs=tmp_path, objective=obj, workers=2, storage=url)
+    kw = dict(preset="smoke", runs=tmp_path, objective=obj, workers=2, storage=url,
+              heartbeat=(1, 3), poll_s=0.5)
     res = run_sweep(st, n_trials=2, **kw)
     assert res.workers == 2 and res.exitcodes == [0, 0]
     spec = res.storage
     assert spec == (url or str(journal_path(tmp_path, "tiny-smoke").resolve()))
     assert [t.state for t in res.study.get_trials()] == [TrialState.COMPLETE] * 2
 
-    # a worker killed mid-trial (RUNNING, its pid gone) and a trial that raised (FAIL)
-    study = optuna.load_study(study_name=res.key, storage=open_storage(spec),
-                              sampler=st.sampler(), pruner=st.pruner())
+    # a worker killed mid-trial (RUNNING, its pid gone; with an RDB, its heartbeat stopped)
+    # and a trial that raised (FAIL), each on a point the workers had taken from the queue
+    store = open_storage(spec, heartbeat=kw["heartbeat"])
+    study = optuna.load_study(study_name=res.key, storage=store, pruner=st.pruner())
+    done = {params_key(t.params) for t in res.study.get_trials()}
+    left = [p for p in st.grid_points() if params_key(p) not in done]
+    study.enqueue_trial(left[0])
     killed = study.ask()
     st.suggest(killed)
     killed.set_user_attr("worker", {"host": socket.gethostname(), "pid": _dead_pid(),
                                     "start": "0"})
+    if url:
+        store.record_heartbeat(killed._trial_id)
+        time.sleep(kw["heartbeat"][1] + 1.5)  # its last heartbeat is older than the grace
+    study.enqueue_trial(left[1])
     failed = study.ask()
     st.suggest(failed)
     study.tell(failed, state=TrialState.FAIL)
@@ -175,7 +185,7 @@ def test_objective_in_process_reuses_the_model(tmp_path):
     from sweeps.worker import run_sweep
 
     st = Study("hsmoke", ("tworoom",), {"plan.h": [5, 10]})
-    res = run_sweep(st, preset="smoke", runs=tmp_path, workers=1, overrides=TINY)
+    res = run_sweep(st, preset="smoke", runs=tmp_path, workers=0, overrides=TINY)
     trials = res.study.get_trials()
     assert [t.state for t in trials] == [TrialState.COMPLETE] * 2
     assert len([d for d in (tmp_path / "models").iterdir() if d.is_dir()]) == 1  # h: no retrain
