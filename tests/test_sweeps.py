@@ -202,7 +202,10 @@ def test_ablation_plans_share_artifacts(tmp_path):
     assert p.envs == ["pusht"] and p.seeds == [ABLATION_SEED] == [3072]
     assert plan("table3", preset="smoke", runs=tmp_path, envs=["tworoom"]).envs == ["tworoom"]
     kinds = [j.kind for j in p.jobs]
-    assert kinds.count("collect") == 1 and kinds.count("train") == 5 == kinds.count("eval")
+    methods = {c.method for c in p.cells}  # RWM and the state oracle, each per loss set
+    assert methods == {"rwm", "oracle"}
+    assert kinds.count("collect") == 1
+    assert kinds.count("train") == 5 * len(methods) == kinds.count("eval")
     assert {c.tag for c in p.cells} == set(LOSS_SETS)
     assert not next(c for c in p.cells if c.tag == "enc+consist").cfg.rwm.loss_int
     assert plan("table3", preset="smoke", runs=tmp_path,
