@@ -1,9 +1,13 @@
-"""nox sessions: ``tests`` (default), ``lint``, ``sweep`` (the default study at the quick preset).
+"""nox sessions: ``tests`` (default), ``faults`` (the fault-injection tests), ``lint``, ``sweep``
+(the default study at the quick preset).
 
 Each session installs the package with the constraints file that pins the CPU torch wheel.
+SIGTERM (``timeout``, Slurm, container runtimes) stops nox like Ctrl-C: it passes the stop on to
+the command it runs (``harness sweep`` then stops its workers and keeps what is finished).
 """
 
 import os
+import signal
 
 import nox
 
@@ -12,10 +16,31 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 INSTALL = ["-c", "constraints.txt", "-e", ".[dev]"]
 
 
+def _sigterm_as_interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+signal.signal(signal.SIGTERM, _sigterm_as_interrupt)
+
+
+def _install(session, *args):
+    """``session.install``, except with ``nox --no-venv`` (the environment in use)."""
+    if session.venv_backend != "none":
+        session.install(*args)
+
+
 @nox.session(reuse_venv=True)
 def tests(session):
-    session.install(*INSTALL)
+    _install(session, *INSTALL)
     session.run("pytest", "-q", *session.posargs, env={"MUJOCO_GL": "egl"})
+
+
+@nox.session(reuse_venv=True)
+def faults(session):
+    """Killed workers, SIGTERM, two sweep workers on PostgreSQL ($RWM_TEST_PG_URL, else skipped)."""
+    _install(session, "-c", "constraints.txt", "-e", ".[dev,postgres]")
+    session.run("pytest", "-q", "-rs", "-m", "faults", *session.posargs,
+                env={"MUJOCO_GL": "egl"})
 
 
 @nox.session(reuse_venv=True)
@@ -26,6 +51,8 @@ def lint(session):
 
 @nox.session(reuse_venv=True)
 def sweep(session):
-    session.install(*INSTALL)
+    _install(session, *INSTALL)
+    # on an interrupt nox waits a second for the command (which may have had the signal too),
+    # then sends it SIGTERM and gives it the time to stop its workers (sweeps.worker.STOP_GRACE_S)
     session.run("harness", "sweep", "--preset", "quick", *session.posargs,
-                env={"MUJOCO_GL": "egl"})
+                env={"MUJOCO_GL": "egl"}, interrupt_timeout=1.0, terminate_timeout=20.0)

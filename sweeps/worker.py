@@ -524,30 +524,29 @@ def _stop_signals():
 
 
 def _wait(procs, timeout: float) -> None:
-    """Wait until every process in ``procs`` has exited, at most ``timeout`` seconds."""
+    """Wait until every process in ``procs`` has exited, at most ``timeout`` seconds; a further
+    interrupt meanwhile changes nothing (the workers are stopping already)."""
     end = time.monotonic() + timeout
     while True:
         alive = [p for p in procs if p.exitcode is None]  # exitcode reaps an exited child
         left = end - time.monotonic()
         if not alive or left <= 0:
             return
-        connection.wait([p.sentinel for p in alive], timeout=left)
+        with contextlib.suppress(KeyboardInterrupt):
+            connection.wait([p.sentinel for p in alive], timeout=left)
 
 
 def stop_workers(procs, grace: float = STOP_GRACE_S) -> None:
     """Stop the workers after an interrupt: they may have had the signal too (a terminal's
     Ctrl-C, ``timeout``, Slurm signal the process group); the others get SIGTERM after a second;
-    each records its trial and exits; SIGKILL after ``grace`` seconds. A second interrupt kills
-    them at once."""
-    try:
-        _wait(procs, 1.0)
-        for p in procs:
-            if p.exitcode is None:
-                with contextlib.suppress(ProcessLookupError):
-                    os.kill(p.pid, signal.SIGTERM)
-        _wait(procs, grace)
-    except KeyboardInterrupt:
-        pass
+    each records its trial (a training saves a checkpoint) and exits; SIGKILL after ``grace``
+    seconds."""
+    _wait(procs, 1.0)
+    for p in procs:
+        if p.exitcode is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(p.pid, signal.SIGTERM)
+    _wait(procs, grace)
     for p in procs:
         if p.exitcode is None:
             p.kill()
