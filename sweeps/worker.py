@@ -295,20 +295,26 @@ def _pop_waiting(study, storage, study_id: int) -> int | None:
     return None
 
 
-def _take(study, storage, definition: Study, n_target: int, study_id: int):
+def _take(study, storage, definition: Study, n_target: int, study_id: int, since: int = 0):
     """The next trial for this worker, marked with its identity; None if there is none to take:
-    the target is met, or (grid) nothing is queued, or (TPE) enough trials are running."""
+    the target is met, or (grid) nothing is queued, or (TPE) enough trials are running or have
+    failed with an error in this run (trial numbers >= ``since``), so that an objective that
+    always fails ends the run rather than asking new trials for ever."""
     import optuna
+    from optuna.trial import TrialState
 
-    c = counts(study.get_trials(deepcopy=False), definition.is_grid)
+    trials = study.get_trials(deepcopy=False)
+    c = counts(trials, definition.is_grid)
     if c.done >= n_target:
         return None
+    errors = sum(t.state == TrialState.FAIL and t.number >= since and "error" in t.user_attrs
+                 for t in trials)
     if definition.is_grid:
         tid = _pop_waiting(study, storage, study_id)
         if tid is None:
             return None
         trial = optuna.Trial(study, tid)
-    elif c.waiting or c.done + c.running < n_target:
+    elif c.waiting or c.done + c.running + errors < n_target:
         with warnings.catch_warnings():  # ask() outside optimize(), with a heartbeat storage
             warnings.filterwarnings("ignore", message=".*Heartbeat of storage.*")
             trial = study.ask()
@@ -375,15 +381,16 @@ def run_trial(study, storage, trial, objective) -> None:
 
 
 def work(study, storage, definition: Study, objective, n_target: int, *, rdb: bool,
-         lock: HostLock, poll_s: float = POLL_S) -> int:
+         lock: HostLock, poll_s: float = POLL_S, since: int = 0) -> int:
     """Take and run trials until the study has ``n_target`` finished ones, or until there is
-    nothing to take and no running trial to wait for; return the number run here."""
+    nothing to take and no running trial to wait for; return the number run here. ``since``:
+    the first trial number of this run (see :func:`_take`)."""
     study_id = storage.get_study_id_from_name(study.study_name)
     ran = 0
     while True:
         with lock:
             reap(study, storage, rdb)
-            trial = _take(study, storage, definition, n_target, study_id)
+            trial = _take(study, storage, definition, n_target, study_id, since)
         if trial is not None:
             run_trial(study, storage, trial, objective)
             ran += 1
@@ -410,6 +417,7 @@ class WorkerTask:
     log: Path
     parent: int
     poll_s: float = POLL_S
+    since: int = 0
 
 
 def work_study(key: str, storage, definition: Study):
@@ -482,7 +490,8 @@ def _worker_main(task: WorkerTask) -> None:
         storage = open_storage(task.spec, heartbeat=task.heartbeat)
         study = work_study(task.key, storage, task.definition)
         work(study, storage, task.definition, task.objective, task.n_target,
-             rdb="://" in task.spec, lock=HostLock(task.lock), poll_s=task.poll_s)
+             rdb="://" in task.spec, lock=HostLock(task.lock), poll_s=task.poll_s,
+             since=task.since)
         code = 0
     except KeyboardInterrupt:
         signum = _stop_signal[0][0] if _stop_signal else signal.SIGINT
@@ -709,7 +718,8 @@ def run_sweep(study: str | Study = "default", *, preset: str = DEFAULT_PRESET,
         rec = recover(ostudy, store, definition, n_target, rdb)
     if objective is None:
         objective = make_objective(definition, preset, env_list, root, overrides)
-    wait_for = len(_watchable(ostudy.get_trials(deepcopy=False), rdb))
+    trials = ostudy.get_trials(deepcopy=False)
+    since, wait_for = len(trials), len(_watchable(trials, rdb))
     k = min(workers, max(rec.todo, 1 if wait_for else 0)) if workers else 0
     codes: list[int] = []
     pids: set[int] = set()
@@ -724,11 +734,12 @@ def run_sweep(study: str | Study = "default", *, preset: str = DEFAULT_PRESET,
 
                     quiet_libraries()
                 work(work_study(key, store, definition), store, definition, objective,
-                     n_target, rdb=rdb, lock=lock, poll_s=poll_s)
+                     n_target, rdb=rdb, lock=lock, poll_s=poll_s, since=since)
             elif k > 0:
                 logs = [folder / "logs" / f"worker-{i}.log" for i in range(k)]
                 tasks = [WorkerTask(i, spec, key, definition, objective, n_target, heartbeat,
-                                    lock.path, logs[i], os.getpid(), poll_s) for i in range(k)]
+                                    lock.path, logs[i], os.getpid(), poll_s, since)
+                         for i in range(k)]
                 codes, pids, interrupted = _spawn(
                     tasks, None if progress is None else
                     (lambda: progress(snapshot(ostudy, definition, n_target, k, t0))), poll_s)

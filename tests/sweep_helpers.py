@@ -37,6 +37,19 @@ class SleepyObjective:
         return float(p["plan.h"]) + float(p["rwm.lambda_enc"])
 
 
+class Broken:
+    """An objective that always raises (a bad config, say)."""
+
+    uses_torch = False
+
+    def __init__(self, study):
+        self.study = study
+
+    def __call__(self, trial) -> float:
+        self.study.suggest(trial)
+        raise RuntimeError("broken on purpose")
+
+
 def grid_study(name: str = "faults"):
     from sweeps.studies import Study
 

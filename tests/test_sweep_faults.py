@@ -187,6 +187,20 @@ def test_a_failing_trial_is_reported_then_retried(tmp_path):
     _points_once(res.study.get_trials(), st.grid_points())
 
 
+def test_a_tpe_study_whose_trials_all_fail_ends(tmp_path):
+    """TPE asks new trials while the target is not met; trials that fail with an error count
+    against the budget of the run, so a broken objective ends it (exit 1) instead of looping."""
+    from sweep_helpers import Broken
+
+    from sweeps.studies import Range
+
+    st = Study("broken", ("tworoom",), {"train.lr": Range(1e-4, 1e-3, log=True)})
+    res = run_sweep(st, preset="smoke", runs=tmp_path, workers=2, n_trials=3, poll_s=0.2,
+                    objective=Broken(st))
+    assert not res.complete and len(res.study.get_trials()) == 3
+    assert sum("broken on purpose" in r for r in res.reasons) == 3, res.reasons
+
+
 # --- killed workers and SIGTERM (cheap objective, real processes) --------------------------------
 def test_kill_9_of_a_worker_mid_trial_then_rerun(tmp_path):
     spec, key = _journal(tmp_path)
