@@ -202,18 +202,29 @@ def test_a_tpe_study_whose_trials_all_fail_ends(tmp_path):
 
 
 # --- killed workers and SIGTERM (cheap objective, real processes) --------------------------------
-def test_kill_9_of_a_worker_mid_trial_then_rerun(tmp_path):
-    spec, key = _journal(tmp_path)
-    with _driver(tmp_path, sleep_s=1.5) as proc:
+def _kill_a_worker(tmp_path: Path, spec: str, key: str, **driver):
+    """Run the driver's study, kill -9 one of its two workers mid-trial, and check that the
+    other took over: the target is reached, every grid point once, the killed trial FAIL and
+    its retry COMPLETE. Returns the trials."""
+    from optuna.trial import TrialState
+
+    with _driver(tmp_path, **driver) as proc:
         trials = _wait_for(_running(spec, key, 2), 60, "two running trials", proc)
         victim = min(trials, key=lambda t: t.number)
         os.kill(victim.user_attrs["worker"]["pid"], signal.SIGKILL)
-        out = _result(proc, 120)
-    # the other worker took over the lost point: the target is reached, no point twice
+        out = _result(proc, 180)
     assert out["code"] == 0 and out["complete"], out
     trials = _study(spec, key).get_trials()
     _points_once(trials, grid_study().grid_points())
-    assert trials[victim.number].state.name == "FAIL"
+    assert trials[victim.number].state == TrialState.FAIL
+    retry = [t for t in trials if t.system_attrs.get("failed_trial") == victim.number]
+    assert len(retry) == 1 and retry[0].state == TrialState.COMPLETE
+    return trials
+
+
+def test_kill_9_of_a_worker_mid_trial_then_rerun(tmp_path):
+    spec, key = _journal(tmp_path)
+    trials = _kill_a_worker(tmp_path, spec, key, sleep_s=1.5)
     again = _rerun(tmp_path)  # nothing left to do
     assert again.complete and again.recovery.todo == 0
     assert len(again.study.get_trials()) == len(trials)
@@ -367,23 +378,13 @@ def test_postgres_study_survives_a_killed_worker(tmp_path):
     marks the trial FAIL and queues it again (RetryHeartbeatStaleTrialCallback), the other
     worker runs it: the study finishes, no grid point lost and none run twice."""
     import optuna
-    from optuna.trial import TrialState
 
     url = _pg_url()
     name = f"faults{uuid.uuid4().hex[:8]}"
     key = f"{name}-smoke"
     try:
-        with _driver(tmp_path, storage=url, sleep_s=3.0, heartbeat=(1, 3), name=name) as proc:
-            trials = _wait_for(_running(url, key, 2), 60, "two running trials", proc)
-            victim = min(trials, key=lambda t: t.number)
-            os.kill(victim.user_attrs["worker"]["pid"], signal.SIGKILL)
-            out = _result(proc, 180)
-        assert out["code"] == 0 and out["complete"], out
-        trials = _study(url, key).get_trials()
-        _points_once(trials, grid_study().grid_points())
-        assert trials[victim.number].state == TrialState.FAIL
-        retry = [t for t in trials if t.system_attrs.get("failed_trial") == victim.number]
-        assert len(retry) == 1 and retry[0].state == TrialState.COMPLETE
+        _kill_a_worker(tmp_path, url, key, storage=url, sleep_s=3.0, heartbeat=(1, 3),
+                       name=name)
     finally:
         with contextlib.suppress(KeyError):
             optuna.delete_study(study_name=key, storage=url)
