@@ -21,7 +21,8 @@ import numpy as np
 
 from envs.config import DataConfig
 from envs.dataset import MANIFEST, SCHEMA_VERSION, episode_table, write_shard
-from envs.files import atomic_write_text
+from envs.files import atomic_write_text, read_json, remove_temporaries
+from envs.procs import stop_pool, task, worker_init
 
 
 def _episode_rng(seed: int, episode: int) -> tuple[int, np.random.Generator]:
@@ -66,14 +67,26 @@ def _collect_shard(args: tuple) -> dict:
     os.environ.setdefault("MUJOCO_GL", "egl")
     from envs import make_env, make_policy
 
-    env = make_env(env_name, resolution=resolution, **ekw)
-    policy = make_policy(env_name, policy_name, **pkw)
-    parts = [collect_episode(env, policy, seed, e, steps, render_every) for e in episodes]
-    env.close()
-    rows = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-    entry = write_shard(episode_table(rows), Path(path))
-    atomic_write_text(Path(path).with_suffix(".json"), json.dumps(entry))
+    with task():
+        env = make_env(env_name, resolution=resolution, **ekw)
+        policy = make_policy(env_name, policy_name, **pkw)
+        parts = [collect_episode(env, policy, seed, e, steps, render_every) for e in episodes]
+        env.close()
+        rows = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+        entry = write_shard(episode_table(rows), Path(path))
+        atomic_write_text(Path(path).with_suffix(".json"), json.dumps(entry))
     return entry
+
+
+def _written(path: Path) -> dict | None:
+    """The manifest entry of a shard an earlier, interrupted run wrote completely, else None."""
+    from envs.dataset import SHARD_KEYS, sha256_file
+
+    entry = read_json(path.with_suffix(".json"))
+    if not (isinstance(entry, dict) and all(k in entry for k in SHARD_KEYS)
+            and path.exists() and path.stat().st_size == entry["bytes"]):
+        return None
+    return entry if sha256_file(path) == entry["sha256"] else None
 
 
 def collect(env_name: str, data: DataConfig, out: str | Path, *,
@@ -90,6 +103,7 @@ def collect(env_name: str, data: DataConfig, out: str | Path, *,
         return out
     partial = out.with_name(out.name + ".partial")
     partial.mkdir(parents=True, exist_ok=True)
+    remove_temporaries(partial)  # left by a killed run (the caller holds the dataset's lock)
     episodes, episode_steps, seed = data.episodes, data.episode_steps, data.seed
     resolution, episodes_per_shard, workers = data.resolution, data.episodes_per_shard, data.workers
     pkw = policy_kwargs(env_name, data)
@@ -99,12 +113,10 @@ def collect(env_name: str, data: DataConfig, out: str | Path, *,
     jobs, entries = [], {}
     for k, eps in enumerate(groups):
         path = partial / f"shard-{k:05d}.arrow"
-        side = path.with_suffix(".json")
-        if path.exists() and side.exists():  # written by an earlier, interrupted run
-            entry = json.loads(side.read_text())
-            if path.stat().st_size == entry["bytes"]:
-                entries[k] = entry
-                continue
+        entry = _written(path)  # by an earlier, interrupted run
+        if entry is not None:
+            entries[k] = entry
+            continue
         jobs.append((k, (env_name, resolution, seed, episode_steps, eps, str(path), data.policy,
                          pkw, data.render_every, ekw)))
     done = len(entries)
@@ -119,13 +131,18 @@ def collect(env_name: str, data: DataConfig, out: str | Path, *,
                 progress(done, len(groups))
     else:
         ctx = get_context("spawn")
-        with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx) as pool:
-            futs = {pool.submit(_collect_shard, args): k for k, args in jobs}
-            for fut in as_completed(futs):
-                entries[futs[fut]] = fut.result()
-                done += 1
-                if progress:
-                    progress(done, len(groups))
+        with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx,
+                                 initializer=worker_init) as pool:
+            try:
+                futs = {pool.submit(_collect_shard, args): k for k, args in jobs}
+                for fut in as_completed(futs):
+                    entries[futs[fut]] = fut.result()
+                    done += 1
+                    if progress:
+                        progress(done, len(groups))
+            except BaseException:  # interrupted, or a shard failed: stop the others now
+                stop_pool(pool)
+                raise
     wall = time.perf_counter() - t0
     shards = [entries[k] for k in range(len(groups))]
     spec = env_spec(env_name)
@@ -156,8 +173,6 @@ def collect(env_name: str, data: DataConfig, out: str | Path, *,
         "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
         "shards": shards,
     }
-    for side in partial.glob("shard-*.json"):
-        side.unlink()
     atomic_write_text(partial / MANIFEST, json.dumps(manifest, indent=2))
     # what the data are made of (policy, action statistics, object motion, solved starts)
     from envs.dataset import TrajectoryDataset
@@ -168,6 +183,8 @@ def collect(env_name: str, data: DataConfig, out: str | Path, *,
         env_name, ds.state, ds.probe_state, ds.action, ds.episode)}
     del ds
     atomic_write_text(partial / MANIFEST, json.dumps(manifest, indent=2))
+    for side in partial.glob("shard-*.json"):
+        side.unlink()
     if out.exists():  # an empty or stale folder without manifest
         shutil.rmtree(out)
     os.replace(partial, out)

@@ -29,7 +29,8 @@ class Section(BaseModel):
     """A frozen config section whose field docstrings are its documentation."""
 
     model_config = ConfigDict(frozen=True, extra="forbid", use_attribute_docstrings=True,
-                              validate_default=True)
+                              validate_default=True, allow_inf_nan=False)
+    """Floats must be finite (a learning rate of ``inf`` or ``nan`` is an error)."""
 
 
 S = TypeVar("S", bound=BaseModel)
@@ -86,7 +87,7 @@ class DataConfig(Section):
     """Number of episodes to collect."""
     episode_steps: int = Field(200, ge=1)
     """Env steps per episode (each episode stores episode_steps + 1 observations)."""
-    resolution: int = Field(64, ge=16)
+    resolution: int = Field(64, ge=16, le=1024)
     """Image side in pixels (64 for the CPU presets, 224 for the paper preset)."""
     seed: int = Field(0, ge=0)
     """Collection seed: the same seed gives identical data, whatever the number of workers."""

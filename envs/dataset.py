@@ -19,19 +19,21 @@ counts and sha256) so a truncated or mismatched dataset is an error, never silen
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
-import os
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
 
+from envs.files import ArtifactError, DiskFull, atomic_write_bytes, read_json, write_json
+
 SCHEMA_VERSION = 1
 MANIFEST = "manifest.json"
 
 
-class DatasetError(RuntimeError):
+class DatasetError(ArtifactError):
     """A dataset that is missing, incomplete, corrupted, or not the one asked for."""
 
 
@@ -70,18 +72,37 @@ def episode_table(rows: dict[str, np.ndarray]) -> pa.Table:
 
 
 def write_shard(table: pa.Table, path: Path) -> dict:
-    """Write one shard atomically; return its manifest entry."""
-    tmp = path.with_name(path.name + ".tmp")
-    with pa.OSFile(str(tmp), "wb") as sink, pa.ipc.new_file(sink, table.schema) as w:
+    """Write one shard atomically (a unique temporary name, removed on failure); return its
+    manifest entry."""
+    sink = pa.BufferOutputStream()
+    with pa.ipc.new_file(sink, table.schema) as w:
         w.write_table(table, max_chunksize=table.num_rows)
-    os.replace(tmp, path)
+    data = sink.getvalue()  # pa.Buffer
+    atomic_write_bytes(path, data)
     return {
         "file": path.name,
         "rows": table.num_rows,
         "episodes": int(len(np.unique(table.column("episode").to_numpy()))),
-        "bytes": path.stat().st_size,
-        "sha256": sha256_file(path),
+        "bytes": data.size,
+        "sha256": hashlib.sha256(memoryview(data)).hexdigest(),
     }
+
+
+MANIFEST_KEYS = ("schema_version", "env", "env_id", "resolution", "rows", "episodes",
+                 "content_hash", "shards")
+"""The keys a manifest must have (more are informative)."""
+SHARD_KEYS = ("file", "rows", "bytes", "sha256")
+VERIFIED = ".verified.json"
+"""Beside the manifest: the shards whose checksums were verified, with their size and times
+then, so that a dataset is hashed once, not on every open (a rewritten shard is hashed
+again)."""
+_verified_here: dict[tuple, str] = {}
+"""This process's verified shards, (path, size, mtime, ctime) -> sha256 (read-only folders)."""
+
+
+def _stamp(path: Path) -> tuple[int, int, int]:
+    st = path.stat()
+    return st.st_size, st.st_mtime_ns, st.st_ctime_ns
 
 
 class TrajectoryDataset:
@@ -90,16 +111,26 @@ class TrajectoryDataset:
     def __init__(self, root: str | Path, *, env_id: str | None = None, verify: bool = True):
         self.root = Path(root)
         mpath = self.root / MANIFEST
+        again = f"delete {self.root} and run the same command again to collect it anew"
         if not mpath.exists():
             raise DatasetError(f"{self.root}: no {MANIFEST} (missing or incomplete dataset)")
         try:
             self.manifest = json.loads(mpath.read_text())
-        except json.JSONDecodeError as e:
-            raise DatasetError(f"{mpath}: unreadable manifest ({e})") from None
+        except (OSError, ValueError) as e:
+            raise DatasetError(f"{mpath}: unreadable manifest ({e}); {again}") from None
         m = self.manifest
+        if not isinstance(m, dict):
+            raise DatasetError(f"{mpath}: not a manifest (a JSON object); {again}")
+        lacks = [k for k in MANIFEST_KEYS if k not in m]
+        bad_shards = not isinstance(m.get("shards", []), list) or not all(
+            isinstance(e, dict) and all(k in e for k in SHARD_KEYS) for e in m.get("shards", []))
+        if lacks or bad_shards:
+            what = f"lacks {', '.join(lacks)}" if lacks else "has malformed shard entries"
+            raise DatasetError(f"{mpath}: the manifest {what}; {again}")
         if m.get("schema_version") != SCHEMA_VERSION:
             raise DatasetError(
-                f"{self.root}: schema version {m.get('schema_version')} != {SCHEMA_VERSION}"
+                f"{self.root}: schema version {m.get('schema_version')} != {SCHEMA_VERSION}; "
+                f"{again}"
             )
         if env_id is not None and m.get("env_id") != env_id:
             raise DatasetError(f"{self.root}: dataset is for {m.get('env_id')}, not {env_id}")
@@ -108,38 +139,55 @@ class TrajectoryDataset:
                                               ("episode", "step", "action", "proprio", "state",
                                                "probe_state")}
         res = int(m["resolution"])
+        verified = read_json(self.root / VERIFIED, {}) if verify else {}
+        verified = verified if isinstance(verified, dict) else {}
+        newly = False
         for entry in m["shards"]:
             path = self.root / entry["file"]
             if not path.exists():
-                raise DatasetError(f"{self.root}: shard {entry['file']} is missing")
+                raise DatasetError(f"{self.root}: shard {entry['file']} is missing; {again}")
             if path.stat().st_size != entry["bytes"]:
                 raise DatasetError(
                     f"{path}: size {path.stat().st_size} != {entry['bytes']} in the manifest "
-                    "(truncated or rewritten shard)"
+                    f"(truncated or rewritten shard); {again}"
                 )
-            if verify and sha256_file(path) != entry["sha256"]:
-                raise DatasetError(f"{path}: checksum mismatch (corrupted shard)")
+            if verify:
+                stamp = _stamp(path)
+                known = verified.get(entry["file"])
+                if (known != [*stamp, entry["sha256"]]
+                        and _verified_here.get((str(path), *stamp)) != entry["sha256"]):
+                    if sha256_file(path) != entry["sha256"]:
+                        raise DatasetError(f"{path}: checksum mismatch (corrupted shard); "
+                                           f"{again}")
+                    _verified_here[(str(path), *stamp)] = entry["sha256"]
+                    verified[entry["file"]] = [*stamp, entry["sha256"]]
+                    newly = True
             try:
                 table = pa.ipc.open_file(pa.memory_map(str(path), "r")).read_all()
-            except pa.ArrowInvalid as e:
-                raise DatasetError(f"{path}: not a valid Arrow file ({e})") from None
-            if table.num_rows != entry["rows"]:
-                raise DatasetError(f"{path}: {table.num_rows} rows != {entry['rows']}")
-            col = table.column("pixels")
-            pix = col.chunk(0) if col.num_chunks == 1 else col.combine_chunks()
-            buf = pix.buffers()[1]
-            arr = np.frombuffer(buf, dtype=np.uint8, count=table.num_rows * res * res * 3,
-                                offset=pix.offset * res * res * 3)
-            arr.flags.writeable = False
-            self._pixels.append(arr.reshape(table.num_rows, res, res, 3))  # zero-copy view
-            for k in small:
-                col = table.column(k).combine_chunks()
-                if isinstance(col.type, pa.FixedSizeListType):
-                    width = col.type.list_size
-                    vals = col.flatten().to_numpy(zero_copy_only=False)
-                    small[k].append(vals.reshape(-1, width))
-                else:
-                    small[k].append(col.to_numpy())
+                if table.num_rows != entry["rows"]:
+                    raise DatasetError(f"{path}: {table.num_rows} rows != {entry['rows']}; "
+                                       f"{again}")
+                col = table.column("pixels")
+                pix = col.chunk(0) if col.num_chunks == 1 else col.combine_chunks()
+                buf = pix.buffers()[1]
+                arr = np.frombuffer(buf, dtype=np.uint8, count=table.num_rows * res * res * 3,
+                                    offset=pix.offset * res * res * 3)
+                arr.flags.writeable = False
+                self._pixels.append(arr.reshape(table.num_rows, res, res, 3))  # zero-copy view
+                for k in small:
+                    col = table.column(k).combine_chunks()
+                    if isinstance(col.type, pa.FixedSizeListType):
+                        width = col.type.list_size
+                        vals = col.flatten().to_numpy(zero_copy_only=False)
+                        small[k].append(vals.reshape(-1, width))
+                    else:
+                        small[k].append(col.to_numpy())
+            except (pa.ArrowException, KeyError, ValueError, OSError) as e:
+                raise DatasetError(f"{path}: not a valid shard ({type(e).__name__}: {e}); "
+                                   f"{again}") from None
+        if newly:  # remembered for the next open (best effort: the folder may be read-only)
+            with contextlib.suppress(OSError, DiskFull):
+                write_json(self.root / VERIFIED, verified)
         if not self._pixels:
             raise DatasetError(f"{self.root}: no shards")
         self.episode = np.concatenate(small["episode"]).astype(np.int64)
@@ -149,7 +197,7 @@ class TrajectoryDataset:
         self.state = np.concatenate(small["state"]).astype(np.float64)
         self.probe_state = np.concatenate(small["probe_state"]).astype(np.float32)
         if len(self.episode) != m["rows"]:
-            raise DatasetError(f"{self.root}: {len(self.episode)} rows != {m['rows']}")
+            raise DatasetError(f"{self.root}: {len(self.episode)} rows != {m['rows']}; {again}")
         sizes = [p.shape[0] for p in self._pixels]
         self._offsets = np.concatenate([[0], np.cumsum(sizes)])
         # Episode bounds: first and last row of each row's episode.
