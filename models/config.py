@@ -128,9 +128,9 @@ class TrainConfig(Section):
     """Fraction of the steps with linear warmup before the cosine decay."""
     grad_clip: float = Field(1.0, ge=0)
     """Gradient-norm clipping (0: off)."""
-    precision: Literal["bf16-mixed", "16-mixed", "32-true", "bf16-true", "64-true"] = \
-        "bf16-mixed"
-    """Lightning precision (bf16 autocast on CPU and GPU)."""
+    precision: Literal["bf16-mixed", "16-mixed", "32-true"] = "bf16-mixed"
+    """Lightning precision (bf16 autocast on CPU and GPU); the ``-true`` half and double
+    precisions are not supported (the encoders take float32 frames)."""
     val_frac: float = Field(0.1, gt=0, lt=1)
     """Sample-level validation split."""
     heldout_frac: float = Field(0.0, ge=0, lt=1)

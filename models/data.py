@@ -13,6 +13,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
+from envs.config import ConfigError
 from envs.dataset import SegmentView, TrajectoryDataset
 
 
@@ -55,10 +56,15 @@ class SegmentSet(Dataset):
 
 
 class EpochShuffle(Sampler):
-    """Seeded shuffled batches of indices; a new permutation every epoch."""
+    """Seeded shuffled batches of indices; a new permutation every epoch.
 
-    def __init__(self, n: int, batch_size: int, seed: int, shuffle: bool = True):
-        self.n, self.bs, self.seed, self.shuffle, self.epoch = n, batch_size, seed, shuffle, 0
+    ``start=(epoch, k)`` resumes: the first iteration of that epoch skips the k batches an
+    earlier run already trained on (the permutation depends only on the seed and the epoch)."""
+
+    def __init__(self, n: int, batch_size: int, seed: int, shuffle: bool = True,
+                 start: tuple[int, int] = (0, 0)):
+        self.n, self.bs, self.seed, self.shuffle = n, batch_size, seed, shuffle
+        self.epoch, self._skip = start[0], start
         self.sampler = self  # Lightning calls ``batch_sampler.sampler.set_epoch(epoch)``
 
     def set_epoch(self, epoch: int) -> None:
@@ -72,7 +78,9 @@ class EpochShuffle(Sampler):
         else:
             perm = np.arange(self.n)
         stop = self.n - self.n % self.bs if self.shuffle and self.n >= self.bs else self.n
-        for i in range(0, stop, self.bs):
+        first = self._skip[1] if self._skip[0] == self.epoch else 0
+        self._skip = (-1, 0)  # once
+        for i in range(first * self.bs, stop, self.bs):
             yield perm[i: i + self.bs].tolist()
 
     def __len__(self):
@@ -91,9 +99,12 @@ class SegmentDataModule(L.LightningDataModule):
                  heldout_frac: float = 0.0):
         super().__init__()
         self.ds, self.bs, self.seed, self.num_workers = ds, batch_size, seed, num_workers
+        self._start = (0, 0)
         self.view = SegmentView(ds, frame_skip, segment, history)
         if len(self.view) < 4:
-            raise ValueError(f"dataset {ds.root} has only {len(self.view)} segments")
+            raise ConfigError(f"dataset {ds.root} has only {len(self.view)} training segments "
+                              f"of {segment} model steps x {frame_skip} env steps; collect "
+                              "longer episodes (data.episode_steps) or shorten the segment")
         anchors = self.view.anchors
         if heldout_frac > 0:  # whole episodes never used for training (eval start_split=heldout)
             _, self.heldout_episodes = ds.episode_split(heldout_frac, seed=0)
@@ -109,14 +120,30 @@ class SegmentDataModule(L.LightningDataModule):
         self.train_set = SegmentSet(self.view, self.train_anchors, self.mean, self.std)
         self.val_set = SegmentSet(self.view, self.val_anchors, self.mean, self.std)
 
-    def _loader(self, ds: SegmentSet, shuffle: bool) -> DataLoader:
+    @property
+    def train_batches(self) -> int:
+        """Optimiser steps per epoch (the last partial batch is dropped)."""
+        return len(EpochShuffle(len(self.train_set), min(self.bs, len(self.train_set)),
+                                self.seed))
+
+    def resume_at(self, epoch: int, batches: int) -> None:
+        """The next training loader continues after ``batches`` batches of ``epoch``."""
+        if batches >= self.train_batches:
+            epoch, batches = epoch + 1, 0
+        self._start = (epoch, batches)
+
+    def _loader(self, ds: SegmentSet, shuffle: bool, start=(0, 0)) -> DataLoader:
         bs = min(self.bs, len(ds)) if shuffle else self.bs
-        return DataLoader(ds, batch_sampler=EpochShuffle(len(ds), bs, self.seed, shuffle),
+        # its own generator: making an iterator draws a seed from it, not from the global
+        # random state (which then depends only on the training steps, and resumes exactly)
+        return DataLoader(ds, batch_sampler=EpochShuffle(len(ds), bs, self.seed, shuffle, start),
                           collate_fn=_identity, num_workers=self.num_workers,
-                          persistent_workers=self.num_workers > 0)
+                          persistent_workers=self.num_workers > 0,
+                          generator=torch.Generator().manual_seed(self.seed))
 
     def train_dataloader(self):
-        return self._loader(self.train_set, True)
+        start, self._start = self._start, (0, 0)
+        return self._loader(self.train_set, True, start)
 
     def val_dataloader(self):
         return self._loader(self.val_set, False)
