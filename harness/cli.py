@@ -1,8 +1,11 @@
 """The ``harness`` command. It parses arguments and calls plain functions of the library; it is
 the only code that imports ``sweeps`` and ``reports``.
 
-Bad input (unknown env, preset, method, experiment, override key, bad value) is one line on
-stderr and exit code 2, never a traceback; a failed cell is exit code 1 (completed cells kept).
+Bad input (unknown env, preset, method, experiment, override key, bad value, a bad option, a runs
+folder that is a file or not writable) and anything the user must fix before the same command
+can go on (a damaged dataset or checkpoint, a full disk) is one line on stderr and exit code 2,
+never a traceback; a failed cell is exit code 1 (completed cells kept). Ctrl-C and SIGTERM stop
+the command and its workers promptly, keeping what is complete (exit code 130 or 143).
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ from typing import Annotated
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import typer  # noqa: E402
+from typer.core import TyperGroup  # noqa: E402
 
 from harness.config import (  # noqa: E402
     DEFAULT_PRESET,
@@ -28,7 +32,32 @@ from harness.config import (  # noqa: E402
 )
 from harness.logs import quiet_libraries  # noqa: E402
 
+
+class OneLineErrors(TyperGroup):
+    """Usage errors of the command line (a bad option value, an unknown option) as one line
+    and exit code 2 as well, instead of the usage box."""
+
+    def main(self, *args, standalone_mode: bool = True, **kwargs):
+        try:
+            rv = super().main(*args, standalone_mode=False, **kwargs)
+        except typer.Abort:
+            typer.echo("aborted", err=True)
+            rv = 1
+        except Exception as e:  # click's UsageError family (typer vendors click)
+            if not (hasattr(e, "format_message") and hasattr(e, "exit_code")):
+                raise
+            if type(e).__name__ == "NoArgsIsHelpError":
+                typer.echo(e.format_message())
+            else:
+                typer.echo(f"error: {' '.join(e.format_message().split())}", err=True)
+            rv = e.exit_code
+        if not standalone_mode:
+            return rv
+        sys.exit(rv if isinstance(rv, int) else 0)
+
+
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+                  cls=OneLineErrors,
                   help="Reproduce the Representation World Model paper: collect, train, "
                        "evaluate, probe, sweep, report.")
 bench_app = typer.Typer(no_args_is_help=True, help="Benchmarks that print their figures.")
@@ -44,22 +73,35 @@ def fail(msg: str, code: int = 2):
     raise typer.Exit(code)
 
 
+def _one_line(e: BaseException) -> str:
+    return " ".join(str(e).split())
+
+
 def guarded(fn):
-    """Turn bad-input exceptions into one line and exit code 2."""
+    """Turn bad input, damaged inputs and a full disk into one line and exit code 2; Ctrl-C and
+    SIGTERM into one line and 130 or 143."""
     from envs.dataset import DatasetError
+    from envs.files import ArtifactError, DiskFull, disk_full, is_disk_full
+    from envs.procs import last_signal
+    from harness.runs import RunsFolderError
+    from harness.scheduler import Fatal
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         try:
             return fn(*args, **kwargs)
-        except (ConfigError, UsageError) as e:
-            fail(str(e))
         except DatasetError as e:
-            fail(f"dataset: {e}")
+            fail(f"dataset: {_one_line(e)}")
+        except (ConfigError, UsageError, RunsFolderError, Fatal, DiskFull, ArtifactError) as e:
+            fail(_one_line(e))
         except KeyboardInterrupt:
             typer.echo("interrupted: completed artifacts are kept; rerun the same command to "
                        "resume", err=True)
-            raise typer.Exit(130) from None
+            raise typer.Exit(128 + last_signal()) from None
+        except OSError as e:
+            if is_disk_full(e):
+                fail(_one_line(disk_full(e.filename or "the runs folder")))
+            raise
 
     return wrapper
 
@@ -82,14 +124,22 @@ def _config(env: str, preset: str, overrides: list[str] | None):
     return apply_overrides(make_config(preset, env), overrides or [])
 
 
-def _runs(runs: Path | None) -> Path:
+def _runs(runs: Path | None, create: bool = True) -> Path:
     from harness.runs import runs_root
 
-    return runs_root(runs)
+    return runs_root(runs, create=create)
 
 
 def _seed_override(seed: int | None) -> list[str]:
+    if seed is not None and seed < 0:
+        raise UsageError(f"--seed must be >= 0, got {seed}")
     return [] if seed is None else [f"eval.train_seeds={seed}"]
+
+
+def _positive(**values: int) -> None:
+    for name, v in values.items():
+        if v < 1:
+            raise UsageError(f"--{name.replace('_', '-')} must be >= 1, got {v}")
 
 
 def _build(jobs, root: Path) -> Path:
@@ -106,11 +156,15 @@ def _run_experiment(name: str, root: Path, workers: int, **kw) -> Path:
     """Plan and run an experiment, print its tables (``reports.tables``); exit code 1 when a
     cell failed."""
     from harness.experiments import plan, run
+    from harness.runs import artifact_lock
     from reports import results, tables
 
     p = plan(name, runs=root, **kw)
     quiet_libraries()
-    out = run(p, root, workers=workers)
+    # one command at a time builds a results folder: a second identical command waits (and says
+    # so), then finds every artifact built and writes the same rows and meta.json
+    with artifact_lock(p.out):
+        out = run(p, root, workers=workers)
     rs = results.read(out)
     typer.echo(tables.protocol_line(rs.meta))
     if rs.usable:
@@ -181,6 +235,7 @@ def train_cmd(env: EnvOpt, method: MethodOpt = "rwm", preset: PresetOpt = DEFAUL
 
     if method not in METHODS:
         raise UsageError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
+    _seed_override(seed)
     cfg = _config(env, preset, set_)
     root = _runs(runs)
     quiet_libraries()
@@ -235,6 +290,8 @@ def run_cmd(experiment: Annotated[str, typer.Argument(help="table1, table3, clos
     stages."""
     if workers < 1:
         raise UsageError(f"--workers must be >= 1, got {workers}")
+    env = list(dict.fromkeys(env)) if env else env  # a repeated --env or --method counts once
+    method = list(dict.fromkeys(method)) if method else method
     _run_experiment(experiment, _runs(runs), workers, preset=preset, envs=env, methods=method,
                     overrides=list(set_ or []))
 
@@ -291,10 +348,16 @@ def report_cmd(runs: RunsOpt = None, out: Annotated[Path | None, typer.Option(
                    "--out", help="Report folder (default <runs>/report).")] = None):
     """Build index.html (self-contained) plus the .md/.tex tables and PNG figures from the
     result folders (``<runs>/results/*``)."""
+    from harness.runs import writable_folder
+    from reports import results
     from reports.html import PART_LABEL, build
 
-    root = _runs(runs)
-    rep = build(root, out if out is not None else root / "report")
+    root = _runs(runs, create=False)
+    out = writable_folder(out if out is not None else root / "report", "report folder", "--out")
+    for rs in results.find(root):  # a damaged results folder stops the report before it is built
+        if rs.error and rs.error != "no meta.json":
+            raise UsageError(f"{rs.path}: {rs.error}; rerun its experiment or delete the folder")
+    rep = build(root, out)
     typer.echo(f"report: {rep.index}")
     if rep.present:
         typer.echo("present: " + ", ".join(PART_LABEL.get(p, p) for p in rep.present))
@@ -311,8 +374,16 @@ def report_cmd(runs: RunsOpt = None, out: Annotated[Path | None, typer.Option(
 def bench_collect(env: Annotated[list[str] | None, typer.Option("--env")] = None,
                   steps: int = 400, resolution: int = 64, workers: int = 2):
     """Env steps/s with rendering, per env, with one process and with several."""
+    from envs import env_name
     from harness.bench import bench_collect as run
 
+    _positive(steps=steps, workers=workers)
+    try:
+        env = [env_name(e) for e in env] if env else None
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    if resolution < 16:
+        raise UsageError(f"--resolution must be >= 16, got {resolution}")
     run(envs=env, steps=steps, resolution=resolution, workers=workers)
 
 
@@ -324,6 +395,9 @@ def bench_train_cmd(env: EnvOpt = "pusht", preset: PresetOpt = DEFAULT_PRESET,
     """Training samples/s through Lightning vs a plain torch loop (same model), peak memory."""
     from harness.bench import bench_train
 
+    _positive(steps=steps)
+    if threads < 0:
+        raise UsageError(f"--threads must be >= 0, got {threads}")
     bench_train(_config(env, preset, set_), steps=steps, threads=threads, runs=_runs(runs))
 
 
@@ -350,11 +424,24 @@ def bench_plan_cmd(
 
     if batch < 1 or repeats < 1:
         raise UsageError("--batch and --repeats must be >= 1")
+    if threads < 0:
+        raise UsageError(f"--threads must be >= 0, got {threads}")
+    import torch
+
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, ValueError):
+        raise UsageError(f"unknown --device {device!r}; e.g. cpu or cuda") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise UsageError(f"--device {device}: no CUDA device on this machine")
     bench_plan(_config(env, preset, set_), episodes_batch=batch, repeats=repeats,
                runs=_runs(runs) if runs is not None else None, device=device, threads=threads)
 
 
 def main():  # console-script entry point
+    from envs.procs import interrupt_on_sigterm
+
+    interrupt_on_sigterm()  # SIGTERM (timeout, Slurm, containers) stops like Ctrl-C
     try:
         app()
     except SystemExit as e:

@@ -32,8 +32,8 @@ from models.config import (
 from probes.config import ProbeConfig
 
 __all__ = ["ConfigError", "Config", "EvalConfig", "PRESETS", "DEFAULT_PRESET", "SECTIONS",
-           "make_config", "apply_overrides", "field_info", "from_dict", "to_dict", "stable_hash",
-           "describe"]
+           "make_config", "apply_overrides", "check_cell", "field_info", "from_dict", "to_dict",
+           "stable_hash", "describe"]
 
 Preset = Literal["smoke", "quick", "paper"]
 PRESETS: tuple[str, ...] = typing.get_args(Preset)
@@ -234,6 +234,41 @@ def apply_overrides(cfg: Config, overrides: list[str] | tuple[str, ...]) -> Conf
         section, name = key.split(".", 1)
         d[section][name] = _raw(value, annotation)
     return parse(Config, d)
+
+
+# --- what one cell needs of its config --------------------------------------------------------------
+def check_cell(cfg: Config, method: str, final: str) -> None:
+    """The ranges that depend on what a cell runs (its method and last stage), checked before any
+    work starts; a ConfigError names the fields. A field no stage of the cell reads is never
+    checked (a GC-IDM horizon does not stop an RWM run)."""
+    from models.methods import METHODS
+
+    d = cfg.data
+    fs = cfg.model.frame_skip
+    if method in METHODS and final in ("train", "eval", "probe"):
+        spec = METHODS[method]
+        seg = getattr(cfg, spec.section).segment
+        field = "gcidm.gcidm_max_horizon" if spec.section == "gcidm" else f"{spec.section}.segment"
+        if seg * fs > d.episode_steps:
+            raise ConfigError(f"{field}={seg} model steps x model.frame_skip={fs} = {seg * fs} "
+                              f"env steps do not fit in an episode of data.episode_steps="
+                              f"{d.episode_steps}; shorten the one or lengthen the other")
+    if final == "eval":
+        ev = cfg.eval
+        if ev.goal_offset > d.episode_steps:
+            raise ConfigError(f"eval.goal_offset={ev.goal_offset} does not fit in an episode of "
+                              f"data.episode_steps={d.episode_steps} (a start row needs the goal "
+                              "that many steps later in its episode)")
+        if ev.start_split == "heldout" and d.episodes < 2:
+            raise ConfigError("eval.start_split=heldout needs data.episodes >= 2 (episodes kept "
+                              "out of training)")
+        if method in METHODS and "cem_topk" in METHODS[method].plan_fields \
+                and cfg.plan.cem_topk > cfg.plan.cem_samples:
+            raise ConfigError(f"plan.cem_topk={cfg.plan.cem_topk} must be at most "
+                              f"plan.cem_samples={cfg.plan.cem_samples} (the elites are among "
+                              "the samples)")
+    if final == "probe" and d.episodes < 2:
+        raise ConfigError("probes need data.episodes >= 2 (an episode-split validation set)")
 
 
 # --- serialisation and hashing --------------------------------------------------------------------

@@ -27,6 +27,7 @@ import os
 import platform
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -40,11 +41,41 @@ EVAL_RUNTIME = ("num_envs", "strips", "train_seeds")
 """``eval`` fields that do not change an evaluation's rows (left out of eval keys)."""
 
 
-def runs_root(runs: str | Path | None = None) -> Path:
-    """``--runs`` if given, else ``$HARNESS_RUNS``, else ``runs/``."""
+class RunsFolderError(ValueError):
+    """A runs folder that is missing, not a folder, or not writable (the message says which)."""
+
+
+def runs_root(runs: str | Path | None = None, create: bool = True) -> Path:
+    """``--runs`` if given, else ``$HARNESS_RUNS``, else ``runs/``: created if missing (unless
+    ``create`` is false: it must exist) and checked to be a writable folder."""
     root = Path(runs or os.environ.get("HARNESS_RUNS") or DEFAULT_RUNS)
-    root.mkdir(parents=True, exist_ok=True)
-    return root
+    if not create and not root.is_dir():
+        raise RunsFolderError(f"runs folder {root} does not exist (give --runs or "
+                              "$HARNESS_RUNS the folder your runs wrote)")
+    return writable_folder(root, "runs folder", "--runs")
+
+
+def writable_folder(path: Path, what: str = "folder", option: str = "--runs") -> Path:
+    """``path``, created if missing, after checking that it is a folder this process can write
+    (permissions, a read-only filesystem); RunsFolderError says what is wrong."""
+    path = Path(path)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        raise RunsFolderError(f"{what} {path} is a file, not a folder; give {option} a "
+                              "folder") from None
+    except OSError as e:
+        raise RunsFolderError(f"cannot create the {what} {path}: {e.strerror}; give {option} "
+                              "a writable folder") from None
+    if not path.is_dir():
+        raise RunsFolderError(f"{what} {path} is not a folder; give {option} a folder")
+    try:
+        with tempfile.NamedTemporaryFile(dir=path, prefix=".write-test-"):
+            pass
+    except OSError as e:
+        raise RunsFolderError(f"{what} {path} is not writable ({e.strerror}); give {option} "
+                              "a writable folder") from None
+    return path
 
 
 # --- keys: exactly what each artifact depends on --------------------------------------------------

@@ -7,6 +7,12 @@ artifacts, and records a failed job (and the jobs that depend on it) instead of 
 others. With ``workers >= 1`` jobs run in a pool of spawned processes with one torch thread each
 (two 1-thread processes share a 2-core machine better than one 2-thread process); with
 ``workers=0`` they run here, one after the other (the single-cell commands and the sweeps).
+
+Before any job starts, :func:`preflight` checks the inputs that already exist (datasets against
+their checksums, model checkpoints). A damaged input, a full disk or an invalid config is
+:class:`Fatal` rather than a failed cell: the run stops (its workers are stopped promptly and save
+what they can) and the error names the file and what to do. Ctrl-C or SIGTERM stops the workers
+the same way.
 """
 
 from __future__ import annotations
@@ -18,7 +24,11 @@ from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
 
-from harness.config import Config, from_dict, to_dict
+from envs.config import ConfigError
+from envs.dataset import DatasetError
+from envs.files import ArtifactError, DiskFull, disk_full, is_disk_full
+from envs.procs import stop_pool, task, worker_init
+from harness.config import Config, check_cell, from_dict, to_dict
 from harness.progress import Bar, console
 from harness.runs import dataset_dir, eval_dir, model_dir, probe_dir
 from harness.stages import is_done, run_stage
@@ -46,6 +56,7 @@ def cell_jobs(cfg: Config, method: str, seed: int, runs: Path, final: str) -> li
     inputs, in dependency order. A reference row (random, noop) needs only the dataset."""
     from models.methods import METHODS
 
+    check_cell(cfg, method, final)
     data = Job("collect", cfg, dataset_dir(cfg, runs))
     if final == "collect":
         return [data]
@@ -86,7 +97,8 @@ def _run_job(kind: str, cfg_dict: dict, method: str, seed: int, runs: str) -> fl
 
     quiet_libraries()
     t0 = time.perf_counter()
-    run_stage(kind, from_dict(cfg_dict), method, seed, Path(runs))
+    with task():  # SIGTERM from the parent: stop this job, saving what it can
+        run_stage(kind, from_dict(cfg_dict), method, seed, Path(runs))
     return time.perf_counter() - t0
 
 
@@ -94,10 +106,57 @@ def _error(e: BaseException) -> str:
     return f"{type(e).__name__}: {e}"
 
 
+class Fatal(RuntimeError):
+    """A job error that stops the whole run: a damaged input (dataset, checkpoint), a full disk,
+    an invalid config. The message names the file and what to do."""
+
+
+def fatal(e: BaseException) -> Fatal | None:
+    """The :class:`Fatal` error ``e`` stands for, or None for an ordinary job failure."""
+    if isinstance(e, Fatal):
+        return e
+    if isinstance(e, DiskFull):
+        return Fatal(str(e))
+    if is_disk_full(e):
+        return Fatal(str(disk_full(getattr(e, "filename", None) or "an artifact")))
+    if isinstance(e, DatasetError):
+        return Fatal(f"dataset: {e}")
+    if isinstance(e, (ArtifactError, ConfigError)):  # a checkpoint or run folder; a config
+        return Fatal(str(e))
+    return None
+
+
+def preflight(jobs: list[Job]) -> None:
+    """Check the inputs of the jobs still to do that exist already, before any work starts: each
+    dataset against its checksums (once per dataset, see ``envs.dataset``) and each finished
+    model's run folder and checkpoint. Raises :class:`Fatal` naming the damaged file."""
+    from envs import ENVS
+    from envs.dataset import TrajectoryDataset
+    from models.train import CheckpointError, read_checkpoint
+
+    kinds = {j.folder: j.kind for j in jobs}
+    needed = {d for j in jobs if not is_done(j.kind, j.folder) for d in j.deps}
+    for folder in sorted(needed, key=str):
+        kind = kinds.get(folder)
+        try:
+            if kind == "collect" and is_done("collect", folder):
+                env = next(j.cfg.env for j in jobs if j.folder == folder)
+                TrajectoryDataset(folder, env_id=ENVS[env], verify=True)
+            elif kind == "train" and is_done("train", folder):
+                read_checkpoint(folder / "model.ckpt")
+        except DatasetError as e:
+            raise Fatal(f"dataset: {e}") from None
+        except CheckpointError as e:
+            raise Fatal(f"{e}; delete {folder} and run the same command again to train it "
+                        "anew") from None
+
+
 def run_jobs(jobs: list[Job], runs: Path, workers: int = 0, title: str = "jobs"
              ) -> dict[str, str]:
-    """Run ``jobs`` (merged) in dependency order; return the failures, job label -> reason."""
+    """Run ``jobs`` (merged) in dependency order; return the failures, job label -> reason.
+    Raises :class:`Fatal` (the run stops) for a damaged input, a full disk or a bad config."""
     jobs = merge(jobs)
+    preflight(jobs)
     todo = [j for j in jobs if not is_done(j.kind, j.folder)]
     done = {j.folder for j in jobs} - {j.folder for j in todo}
     failed: dict[Path, str] = {}
@@ -110,43 +169,56 @@ def run_jobs(jobs: list[Job], runs: Path, workers: int = 0, title: str = "jobs"
             try:
                 run_stage(j.kind, j.cfg, j.method, j.seed, Path(runs))
             except Exception as e:  # recorded per job; the caller reports it
+                if (f := fatal(e)) is not None:
+                    raise f from None
                 failed[j.folder] = _error(e)
         return {labels[f]: msg for f, msg in failed.items()}
     ctx = get_context("spawn")
     running: dict = {}
-    with Bar(title, len(todo)) as bar, ProcessPoolExecutor(workers, mp_context=ctx) as pool:
-        finished = 0
-        while todo or running:
-            for j in [j for j in todo if any(d in failed for d in j.deps)]:
-                failed[j.folder] = "dependency failed"
-                todo.remove(j)
-                finished += 1
-            for j in [j for j in todo if all(d in done for d in j.deps)]:
-                if len(running) >= workers:
-                    break
-                fut = pool.submit(_run_job, j.kind, to_dict(j.cfg), j.method, j.seed,
-                                  str(runs))
-                running[fut] = j
-                todo.remove(j)
-            if not running:
-                for j in todo:  # nothing runnable: a dependency outside the job list
-                    failed[j.folder] = "unmet dependency"
-                break
-            bar.update(finished, info=", ".join(j.label() for j in running.values()))
-            complete, _ = wait(list(running), return_when=FIRST_COMPLETED)
-            for fut in complete:
-                j = running.pop(fut)
-                finished += 1
-                try:
-                    fut.result()
-                    done.add(j.folder)
-                except KeyboardInterrupt:
-                    raise
-                except Exception as e:  # recorded per cell; the table marks it
-                    failed[j.folder] = _error(e)
-                    console.print(f"[red]failed[/red] {j.label()}: {e}")
-            bar.update(finished, info=", ".join(j.label() for j in running.values()))
+    with Bar(title, len(todo)) as bar, ProcessPoolExecutor(workers, mp_context=ctx,
+                                                           initializer=worker_init) as pool:
+        try:
+            _run_pool(pool, workers, todo, done, failed, running, bar, runs)
+        except BaseException:  # interrupted, or a fatal error: stop the workers now
+            stop_pool(pool)
+            raise
     return {labels[f]: msg for f, msg in failed.items()}
+
+
+def _run_pool(pool, workers: int, todo: list[Job], done: set, failed: dict, running: dict, bar,
+              runs: Path) -> None:
+    finished = 0
+    while todo or running:
+        for j in [j for j in todo if any(d in failed for d in j.deps)]:
+            failed[j.folder] = "dependency failed"
+            todo.remove(j)
+            finished += 1
+        for j in [j for j in todo if all(d in done for d in j.deps)]:
+            if len(running) >= workers:
+                break
+            fut = pool.submit(_run_job, j.kind, to_dict(j.cfg), j.method, j.seed, str(runs))
+            running[fut] = j
+            todo.remove(j)
+        if not running:
+            for j in todo:  # nothing runnable: a dependency outside the job list
+                failed[j.folder] = "unmet dependency"
+            break
+        bar.update(finished, info=", ".join(j.label() for j in running.values()))
+        complete, _ = wait(list(running), return_when=FIRST_COMPLETED)
+        for fut in complete:
+            j = running.pop(fut)
+            finished += 1
+            try:
+                fut.result()
+                done.add(j.folder)
+            except KeyboardInterrupt:
+                raise
+            except Exception as e:  # recorded per cell; the table marks it
+                if (f := fatal(e)) is not None:
+                    raise f from None
+                failed[j.folder] = _error(e)
+                console.print(f"[red]failed[/red] {j.label()}: {e}")
+        bar.update(finished, info=", ".join(j.label() for j in running.values()))
 
 
 class StageFailed(RuntimeError):

@@ -5,8 +5,10 @@ reference row) on a dataset, ``probe`` a trained encoder on a dataset.
 A stage never builds its inputs: it raises :class:`MissingInput` when one is missing (the
 scheduler, ``harness.scheduler``, runs the stages of a cell in order). A complete artifact is
 returned at once; otherwise the stage takes the artifact's lock, checks again (another process
-may have finished it meanwhile) and builds it. Evaluation and probes run on the device the model
-trained on, when this machine has it; provenance records the device that ran the stage.
+may have finished it meanwhile), removes the temporary files a killed run left in it and builds
+it. Every stage reads its dataset verified against its checksums (hashed once per dataset, see
+``envs.dataset``). Evaluation and probes run on the device the model trained on, when this
+machine has it; provenance records the device that ran the stage.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from envs.files import read_json, write_json, write_parquet
+from envs.files import read_json, remove_temporaries, write_json, write_parquet
 from harness.config import Config, stable_hash
 from harness.progress import Bar
 from harness.runs import (
@@ -41,9 +43,11 @@ def is_done(kind: str, folder: Path) -> bool:
     folder = Path(folder)
     if kind == "collect":
         return (folder / "manifest.json").exists()
+    status = read_json(folder / "status.json", {})
+    done = isinstance(status, dict) and status.get("state") == "done"
     if kind == "train":
-        return (folder / "model.ckpt").exists()
-    return read_json(folder / "status.json", {}).get("state") == "done"
+        return done and (folder / "model.ckpt").exists()
+    return done
 
 
 def open_dataset(cfg: Config, runs: Path, verify: bool = True):
@@ -95,9 +99,11 @@ def train(cfg: Config, method: str, seed: int, runs: Path) -> Path:
     out = model_dir(cfg, method, seed, runs)
     if is_done("train", out):
         return out
-    ds = open_dataset(cfg, runs)
     trains_on = finished_model(cfg, spec.trains_on, seed, runs) if spec.trains_on else None
     with artifact_lock(out):
+        if is_done("train", out):
+            return out
+        ds = open_dataset(cfg, runs)
         train_model(method, ds, out, model=cfg.model, section=getattr(cfg, spec.section),
                     train=cfg.train, seed=seed, trains_on=trains_on)
     return out
@@ -116,7 +122,7 @@ def evaluate(cfg: Config, method: str, seed: int, runs: Path) -> Path:
     out = eval_dir(cfg, method, seed, runs)
     if is_done("eval", out):
         return out
-    ds = open_dataset(cfg, runs, verify=False)
+    ds = open_dataset(cfg, runs)
     if method in METHODS:
         run = finished_model(cfg, method, seed, runs)
         device = run_device(run)
@@ -133,6 +139,7 @@ def evaluate(cfg: Config, method: str, seed: int, runs: Path) -> Path:
     with artifact_lock(out):
         if is_done("eval", out):
             return out
+        remove_temporaries(out)
         ev = cfg.eval
         episodes = None
         if ev.start_split == "heldout":  # the episodes the DataModule kept out of training
@@ -145,8 +152,11 @@ def evaluate(cfg: Config, method: str, seed: int, runs: Path) -> Path:
         for es in ev.eval_seeds:
             part = out / f"seed{es}.parquet"
             if part.exists():
-                parts.append(pd.read_parquet(part))
-                continue
+                try:
+                    parts.append(pd.read_parquet(part))
+                    continue
+                except Exception:  # damaged by something else than us: evaluated again
+                    part.unlink()
             planner = planner_for(es)
             starts = sample_starts(ds, ev, es, episodes)
             goals = starts + ev.goal_offset
@@ -190,12 +200,13 @@ def probe(cfg: Config, method: str, seed: int, runs: Path) -> Path:
     out = probe_dir(cfg, method, seed, runs)
     if is_done("probe", out):
         return out
-    ds = open_dataset(cfg, runs, verify=False)
+    ds = open_dataset(cfg, runs)
     run = finished_model(cfg, method, seed, runs)
     device = run_device(run)
     with artifact_lock(out):
         if is_done("probe", out):
             return out
+        remove_temporaries(out)
         with Bar(f"encode {cfg.env} {method} s{seed}", len(ds)) as bar:
             df = probe_model(cfg.probe, run, ds, out, seed=seed,
                              features=features_path(cfg, method, seed, runs), device=device,

@@ -241,6 +241,7 @@ def test_cli_report_command(tmp_path):
 
     from harness.cli import app
 
+    (tmp_path / "empty").mkdir()  # a runs folder that does not exist is an error (test_faults)
     res = CliRunner().invoke(app, ["report", "--runs", str(tmp_path / "empty")])
     assert res.exit_code == 0, res.output
     assert f"report: {tmp_path / 'empty' / 'report' / 'index.html'}" in res.output
