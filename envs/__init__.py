@@ -54,6 +54,14 @@ for _name, _id in ENVS.items():
     if _id not in gym.registry:
         gym.register(id=_id, entry_point=_ENTRY[_name], disable_env_checker=True)
 
+TASK_ENVS: dict[str, str] = {"libero_goal": "rwm/LiberoGoal-v0"}
+"""Envs whose goal is a task id, not an image (``envs.libero``, Table 2's own runner
+``harness.table2``), so no goal-image experiment picks them up; the simulator runs in its own
+virtualenv (``harness libero setup``)."""
+if "rwm/LiberoGoal-v0" not in gym.registry:
+    gym.register(id="rwm/LiberoGoal-v0", entry_point="envs.libero:LiberoGoal",
+                 disable_env_checker=True)
+
 
 def env_name(name_or_id: str) -> str:
     """Normalise a short name or a gymnasium id to the short name; raise ValueError if unknown."""

@@ -19,6 +19,7 @@ from typing import Protocol
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from models.rwm import construct, idm_windows
 
@@ -222,7 +223,7 @@ def rwm_planner(module, plan, *, seed: int = 0, device: str | torch.device = "cp
     """The PathPlanner of a trained RWM module with ``plan.h`` and ``plan.horizon`` (the
     planner is deterministic: ``seed`` is not used)."""
     module = module.to(device).eval()
-    encoder = planning_encoder(module.encoder)
+    encoder = planning_encoder(module.encoder, device)
 
     def encode(pixels):
         return encoder(torch.from_numpy(np.ascontiguousarray(pixels)).to(device)).float()
@@ -236,10 +237,59 @@ def rwm_planner(module, plan, *, seed: int = 0, device: str | torch.device = "cp
                        horizon=plan.horizon)
 
 
-def planning_encoder(encoder: torch.nn.Module) -> torch.nn.Module:
-    """A copy of an image encoder for planning: eval mode, weights in the channels-last layout.
-    Frames arrive as uint8 (N, H, W, 3), which the encoder permutes to (N, 3, H, W) without a
-    copy, so the input is channels-last already; with weights in the same layout oneDNN runs
-    each convolution without converting it (one 64 px frame, quick CNN, one thread: 0.65 ->
-    0.45 ms). The numbers are those of ``encoder``, to float tolerance."""
-    return copy.deepcopy(encoder).eval().to(memory_format=torch.channels_last)
+class PatchConv2d(torch.nn.Module):
+    """A ``Conv2d`` that computes a small output as one matrix product over its input's patches.
+
+    The patches of a channels-last input are a strided view of the padded input, copied once into
+    a (positions, kh * kw * C) matrix. With at most ``MAX_ROWS`` output positions in the batch
+    this beats the convolution call on a CPU thread, whose fixed cost dominates on small maps
+    (the quick CNN on one 64 px frame, one thread: its layers on 32 to 8 px maps took 0.20 ms
+    as matrix products and 0.30 ms as convolutions, on a shared 2-core machine); larger outputs
+    go to the convolution. Same numbers to float tolerance."""
+
+    MAX_ROWS = 256
+
+    def __init__(self, conv: torch.nn.Conv2d):
+        super().__init__()
+        self.conv = conv
+        kh, kw = conv.kernel_size
+        self.register_buffer("weight_t", conv.weight.detach().permute(2, 3, 1, 0)
+                             .reshape(kh * kw * conv.in_channels, conv.out_channels).contiguous())
+
+    @staticmethod
+    def fits(conv: torch.nn.Module) -> bool:
+        return (isinstance(conv, torch.nn.Conv2d) and conv.groups == 1
+                and tuple(conv.dilation) == (1, 1) and conv.padding_mode == "zeros"
+                and not isinstance(conv.padding, str))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        c = self.conv
+        n, ch, h, w = x.shape
+        (kh, kw), (sh, sw), (ph, pw) = c.kernel_size, c.stride, c.padding
+        ho, wo = (h + 2 * ph - kh) // sh + 1, (w + 2 * pw - kw) // sw + 1
+        if n * ho * wo > self.MAX_ROWS:
+            return c(x)
+        xp = F.pad(x.permute(0, 2, 3, 1), (0, 0, pw, pw, ph, ph))  # (n, H + 2p, W + 2p, C)
+        s = xp.stride()
+        patches = xp.as_strided((n, ho, wo, kh, kw, ch),
+                                (s[0], sh * s[1], sw * s[2], s[1], s[2], s[3]))
+        cols = patches.reshape(n * ho * wo, kh * kw * ch)
+        y = cols @ self.weight_t if c.bias is None else torch.addmm(c.bias, cols, self.weight_t)
+        return y.view(n, ho, wo, -1).permute(0, 3, 1, 2)  # channels-last again
+
+
+def planning_encoder(encoder: torch.nn.Module, device: str | torch.device = "cpu"
+                     ) -> torch.nn.Module:
+    """A copy of an image encoder for planning: eval mode, weights in the channels-last layout
+    and, on the CPU, its convolutions as :class:`PatchConv2d`. Frames arrive as uint8
+    (N, H, W, 3), which the encoder permutes to (N, 3, H, W) without a copy, so the input is
+    channels-last already; with weights in the same layout oneDNN runs each convolution without
+    converting it (one 64 px frame, quick CNN, one thread: 0.8 -> 0.6 ms on a shared 2-core
+    machine). The numbers are those of ``encoder``, to float tolerance."""
+    enc = copy.deepcopy(encoder).eval().to(device).to(memory_format=torch.channels_last)
+    if torch.device(device).type == "cpu":
+        for mod in list(enc.modules()):
+            for child, sub in list(mod.named_children()):
+                if PatchConv2d.fits(sub):
+                    setattr(mod, child, PatchConv2d(sub))
+    return enc

@@ -135,3 +135,22 @@ def test_episodes_with_different_horizons(rwm):
             setattr(alone, f, getattr(ctx, f)[i:i + 1])
         one = planner.plan(alone)
         np.testing.assert_allclose(both[i], one[0, :both.shape[1]], atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("cin, cout, k, stride, pad, bias, n, side", [
+    (3, 8, 4, 2, 1, True, 1, 16), (8, 16, 3, 1, 1, False, 2, 8), (4, 4, 2, 2, 0, True, 3, 6),
+    (16, 32, 4, 2, 1, True, 10, 32),  # many output positions: the convolution itself
+])
+def test_patch_conv_is_the_convolution(cin, cout, k, stride, pad, bias, n, side):
+    from models.planners import PatchConv2d
+
+    torch.manual_seed(0)
+    conv = torch.nn.Conv2d(cin, cout, k, stride=stride, padding=pad, bias=bias).eval()
+    x = torch.randn(n, side, side, cin).permute(0, 3, 1, 2)  # channels-last, as the frames
+    assert PatchConv2d.fits(conv)
+    with torch.no_grad():
+        torch.testing.assert_close(PatchConv2d(conv)(x), conv(x), atol=1e-5, rtol=1e-5)
+        xc = x.contiguous()  # and a plain NCHW input
+        torch.testing.assert_close(PatchConv2d(conv)(xc), conv(xc), atol=1e-5, rtol=1e-5)
+    assert not PatchConv2d.fits(torch.nn.Conv2d(4, 4, 3, groups=2))
+    assert not PatchConv2d.fits(torch.nn.Conv2d(4, 4, 3, padding="same"))
