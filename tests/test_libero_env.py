@@ -168,5 +168,3 @@ def test_env_contract_and_the_checker():
         assert ok and env.is_success()  # LIBERO's own checker of the BDDL goal
     finally:
         env.close()
-
-
