@@ -141,9 +141,9 @@ def _preset_sections(preset: str, env: str) -> dict[str, dict[str, Any]]:
         train = dict(max_steps=800, batch_size=64, val_every=200,
                      lr=5e-4 if env != "reacher" else 3e-4)
         if env == "cube":
-            # OGBench's arm meshes render at ~20 frames/s here: a smaller dataset keeps the
-            # collection near 4 minutes on 2 cores.
-            data.update(episodes=50)
+            # OGBench's arm meshes render at ~17 frames/s here: rendering only the frames that
+            # training reads (every frame_skip-th) buys 5x the episodes for the same time.
+            data.update(episodes=250, render_every=5)
         return {
             "data": data,
             "train": train,
