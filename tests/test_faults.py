@@ -280,13 +280,50 @@ BAD = [  # (command line, what the error line says); the runs folder is appended
     (("bench", "plan", "--repeats", "0"), "--repeats must be >= 1"),
     (("bench", "collect", "--steps", "0"), "--steps must be >= 1"),
     (("bench", "train", "--threads", "-1"), "--threads must be >= 0"),
+    (("bench", "collect", "--env", "mars"), "unknown env 'mars'"),
+    (("bench", "collect", "--resolution", "8"), "--resolution must be >= 16"),
+    (("bench", "plan", "--env", "mars"), "unknown env 'mars'"),
+    (("collect", *T, "--set", "data.episodes_per_shard=0"), "data.episodes_per_shard"),
+    (("collect", *T, "--set", "data.seed=-1"), "data.seed"),
+    (("collect", *T, "--set", "data.workers=0"), "data.workers"),
+    (("collect", "--env", "pusht", *SMOKE, "--set", "data.policy=weak", "--set",
+      "data.policy_scale=0"), "data.policy_scale"),
+    (("collect", "--env", "cube", *SMOKE, "--set", "data.supersample=9"), "data.supersample"),
+    (("collect", *T, "--preset", "huge"), "unknown preset 'huge'"),
+    (("collect", "--env", "mars"), "unknown env 'mars'"),
+    (("train", *T, "--set", "model.frame_skip=0"), "model.frame_skip"),
+    (("train", *T, "--set", "model.latent_norm=foo"), "model.latent_norm"),
+    (("train", *T, "--set", "rwm.segment=1"), "rwm.segment"),
+    (("train", *T, "--set", "rwm.lambda_consist=-1"), "rwm.lambda_consist"),
+    (("train", *T, "--set", "rwm.loss_int=maybe"), "expected bool"),
+    (("train", *T, "--set", "rwm.loss_int=false", "--set", "rwm.loss_enc=false", "--set",
+      "rwm.loss_consist=false"), "at least one RWM loss term"),
+    (("train", *T, "--method", "lewm", "--set", "lewm.pred_dropout=1"), "lewm.pred_dropout"),
+    (("train", *T, "--method", "lewm", "--set", "lewm.sigreg_dirs=0"), "lewm.sigreg_dirs"),
+    (("train", *T, "--set", "train.weight_decay=-1"), "train.weight_decay"),
+    (("train", *T, "--set", "train.heldout_frac=1"), "train.heldout_frac"),
+    (("train", *T, "--set", "train.lr="), "train.lr"),
+    (("train", *T, "--set", "train.lr=1e400"), "finite number"),
+    (("train", *T, "--set", "data.resolution=33.5"), "expected int"),
+    (("train", *T, "--method", "random"), "unknown method 'random'"),
+    (("eval", *T, "--method", "nope"), "unknown method 'nope'"),
+    (("eval", *T, "--method", "lewm", "--set", "plan.cem_samples=0"), "plan.cem_samples"),
+    (("eval", *T, "--set", "eval.budget=0"), "eval.budget"),
+    (("eval", *T, "--set", "eval.train_seeds="), "eval.train_seeds"),
+    (("eval", *T, "--set", "eval.eval_seeds=a,b"), "eval.eval_seeds"),
+    (("probe", *T, "--method", "gcidm"), "unknown method 'gcidm' for probes"),
+    (("probe", *T, "--seed", "-1"), "--seed must be >= 0"),
+    (("run", "table9"), "unknown experiment 'table9'"),
+    (("run", "table1", *SMOKE, "--env", "mars"), "unknown env 'mars'"),
+    (("run", "table3", *SMOKE, "--method", "lewm"), "unknown method 'lewm' for table3"),
+    (("config", "--set", "model.encoder=resnet"), "model.encoder"),
 ]
 
 
 @pytest.mark.parametrize("args,needle", BAD, ids=[" ".join(a[:1] + a[-1:]) for a, _ in BAD])
 def test_bad_input_is_one_line_exit_2_and_nothing_done(args, needle, tmp_path):
     runs = tmp_path / "runs"
-    no_runs = args[:2] == ("bench", "collect")  # the one command without --runs
+    no_runs = args[:2] == ("bench", "collect") or args[0] == "config"  # no --runs option
     res = harness(*args, *(() if no_runs else ("--runs", str(runs))))
     line = error_line(res)
     assert needle in line, line
