@@ -241,6 +241,7 @@ def train_cmd(env: EnvOpt, method: MethodOpt = "rwm", preset: PresetOpt = DEFAUL
     quiet_libraries()
     out = _build(cell_jobs(cfg, method, seed, root, "train"), root)
     summ = read_json(out / "summary.json", {})
+    summ = summ if isinstance(summ, dict) else {}
     keys = [k for k in summ if k.startswith("val/")]
     typer.echo(f"{cfg.env} {method} seed {seed}: {summ.get('steps')} steps in "
                f"{summ.get('wall_s')} s on {summ.get('device')}; "

@@ -124,7 +124,8 @@ def device_label(device: str | torch.device) -> str:
 
 def run_device(run_dir: str | Path) -> torch.device:
     """The device a finished run trained on when this machine has it, else the CPU."""
-    trained = str(read_json(Path(run_dir) / "summary.json", {}).get("device_type", "cpu"))
+    summary = read_json(Path(run_dir) / "summary.json", {})
+    trained = str(summary.get("device_type", "cpu")) if isinstance(summary, dict) else "cpu"
     if trained == "cuda" and torch.cuda.is_available():
         return torch.device("cuda")
     return torch.device("cpu")
