@@ -62,6 +62,9 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_
                        "evaluate, probe, sweep, report.")
 bench_app = typer.Typer(no_args_is_help=True, help="Benchmarks that print their figures.")
 app.add_typer(bench_app, name="bench")
+from harness.cli_libero import libero_app  # noqa: E402
+
+app.add_typer(libero_app, name="libero")
 
 
 class UsageError(ValueError):
@@ -280,8 +283,8 @@ def probe_cmd(env: EnvOpt, method: Annotated[str, typer.Option(
 
 @app.command("run")
 @guarded
-def run_cmd(experiment: Annotated[str, typer.Argument(help="table1, table3, closeloop or "
-                                                      "probes.")],
+def run_cmd(experiment: Annotated[str, typer.Argument(help="table1, table3, closeloop, "
+                                                      "probes or table2.")],
             preset: PresetOpt = DEFAULT_PRESET, env: EnvsOpt = None,
             method: Annotated[list[str] | None, typer.Option("--method", help="Restrict to "
                                                              "these methods.")] = None,
@@ -291,6 +294,11 @@ def run_cmd(experiment: Annotated[str, typer.Argument(help="table1, table3, clos
     stages."""
     if workers < 1:
         raise UsageError(f"--workers must be >= 1, got {workers}")
+    if experiment == "table2":  # LIBERO-Goal: its own runner (harness.table2)
+        from harness.cli_libero import run_table2
+
+        run_table2(preset, _runs(runs), methods=method, overrides=list(set_ or []))
+        return
     env = list(dict.fromkeys(env)) if env else env  # a repeated --env or --method counts once
     method = list(dict.fromkeys(method)) if method else method
     _run_experiment(experiment, _runs(runs), workers, preset=preset, envs=env, methods=method,

@@ -48,6 +48,13 @@ METHODS: dict[str, Method] = {m.name: m for m in (
 )}
 """Learned methods by name (the order of Table 1's columns of work)."""
 
+LIBERO_METHODS: dict[str, str] = {
+    "rwm_libero": "models.libero:RWMLiberoModule",
+    "bc_libero": "models.libero:BCModule",
+}
+"""Table 2's learned rows on LIBERO-Goal (``harness.table2``): RWM with the delta predictor and
+the behaviour-cloning reference. Task-conditioned, not goal-image methods, so not in METHODS."""
+
 REFERENCES: tuple[str, ...] = ("random", "noop")
 """Reference rows measured under the same protocol, untrained
 (``models.planners.reference_planner``)."""

@@ -31,6 +31,7 @@ experiments get a part of their own after these."""
 PART_LABEL = {"table1": "Table 1 (continuous control)", "table3": "Table 3 (component ablation)",
               "closeloop": "Closed-loop interval", "probes": "Probes (state / action R²)",
               "scaling": "Scaling (SR against training steps)",
+              "table2": "Table 2 (LIBERO-Goal)",
               "decode": "Physical-state decoding strips", "strips": "Episode strips"}
 PROVENANCE_COLS = ("config_hash", "git_commit", "date", "device", "torch_version")
 PROBE_SETTINGS = ("epochs", "hidden", "lr", "batch_size", "val_frac", "frame_skip", "segment",

@@ -136,3 +136,43 @@ def value_of(x: Value | None) -> tuple[float, float]:
     if x is None:
         return math.nan, math.nan
     return x.mean, (math.nan if x.std is None else x.std)
+
+
+# --- Table 2: LIBERO-Goal ------------------------------------------------------------------------
+SOURCE_TABLE2 = f"{PAPER}, Table 2 (tab:libero-goal)"
+
+
+@dataclass(frozen=True)
+class PublishedTaskRow:
+    """One published row of Table 2: per-task SR (T0..T9, fractions) and the mean."""
+
+    method: str
+    size: str  # model size as printed (billions of parameters)
+    tasks: tuple[Value, ...]
+    mean: Value
+    external: bool = False  # OpenVLA-OFT: a large pretrained external reference
+    key: str = ""  # the harness method it corresponds to, if any
+
+
+def _task_row(method, size, cells: str, mean: str, external=False, key=""):
+    vals = tuple(v(c) for c in cells.split())
+    assert len(vals) == 10
+    return PublishedTaskRow(method, size, vals, v(mean), external, key)
+
+
+TABLE2: list[PublishedTaskRow] = [
+    _task_row("LeWM + OFT-head", "0.07B", "0.64 0.78 0.70 0.76 0.90 0.44 0.60 0.94 0.70 0.66",
+              "0.712"),
+    _task_row("RC-aux + OFT-head", "0.07B", "0.92 0.86 0.80 0.78 0.96 0.48 0.70 0.96 0.86 0.80",
+              "0.812"),
+    _task_row("RWM", "0.03B", "1.00 0.98 0.94 0.92 0.96 0.90 0.64 1.00 1.00 0.96", "0.930",
+              key="rwm_libero"),
+    _task_row("OpenVLA-OFT", "7B", "0.98 0.92 0.96 0.86 1.00 1.00 1.00 1.00 1.00 0.98", "0.970",
+              external=True),
+]
+"""Table 2 (per-task SR on LIBERO-Goal as fractions, T0..T9 in LIBERO's task order, then the
+mean): ViT-Small RWM, 3 training seeds on 8 GPUs, RC-aux's evaluation (LIBERO's checker, one-hot
+task id, agent-view and eye-in-hand cameras, 50 episodes per task, at most 600 steps)."""
+
+TABLE2_NOTE = ("OpenVLA-OFT 7B is a large pretrained external reference (the paper's own "
+               "framing); LeWM and RC-aux use an OFT action head.")

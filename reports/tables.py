@@ -508,6 +508,84 @@ def scaling_spec(df: pd.DataFrame, models: dict | None = None) -> Table:
                  notes, "lr" + "r" * (len(cols) - 2))
 
 
+# --- Table 2: LIBERO-Goal ------------------------------------------------------------------------
+LIBERO_LABEL = {"rwm_libero": ("RWM", "delta predictor + IDM, proprio fusion, task id"),
+                "bc_libero": ("BC", "action head on the same encoder, task id")}
+N_LIBERO_TASKS = 10
+
+
+def _frac(m: float, s: float) -> str:
+    if np.isnan(m):
+        return "-"
+    return f"{m:.2f}" if np.isnan(s) else f"{m:.2f} ± {s:.2f}"
+
+
+def table2_spec(df: pd.DataFrame, meta: dict | None = None, with_published: bool = True
+                ) -> Table:
+    """Table 2: per-task SR (fractions, T0..T9) and the mean of our rows, the scripted
+    demonstrations' success per task, then the paper's rows in their own block. While the data
+    are scripted and the evaluation reduced (``meta["comparability"]``), the title says so."""
+    meta = meta or {}
+    tasks = [f"T{i}" for i in range(N_LIBERO_TASKS)]
+    cols = ["Method", "Inference"] + tasks + ["Mean", "Seeds"]
+    blocks: list[Block] = []
+    if len(df):
+        per = (df.groupby(["method", "train_seed", "task"])["success"].mean()
+               .astype(float).reset_index())
+        present = list(pd.unique(df["method"]))
+        order = [m for m in LIBERO_LABEL if m in present] + sorted(
+            m for m in present if m not in LIBERO_LABEL)
+        rows = []
+        for m in order:
+            d = per[per["method"] == m]
+            label, how = LIBERO_LABEL.get(m, (m, ""))
+            cells = []
+            for i in range(N_LIBERO_TASKS):
+                x = d[d["task"] == i]["success"]
+                mu, sd, _ = mean_std(x) if len(x) else (np.nan, np.nan, 0)
+                cells.append(_frac(mu, sd))
+            means = d.groupby("train_seed")["success"].mean()  # mean over the evaluated tasks
+            mu, sd, _ = mean_std(means)
+            rows.append([label, how] + cells + [_frac(mu, sd), str(d["train_seed"].nunique())])
+        blocks.append(Block("Ours, measured (SR per task, mean ± std across training seeds)",
+                            rows))
+    demos = meta.get("demo_success") or []
+    if demos:
+        by = {int(f["task"]): f for f in demos}
+        cells = [f"{by[i]['succeeded']}/{by[i]['attempts']}" if i in by else "-"
+                 for i in range(N_LIBERO_TASKS)]
+        total = sum(f["succeeded"] for f in demos)
+        blocks.append(Block("Training data: scripted demonstrations kept / attempted per task",
+                            [["scripted policy", "waypoints from object poses, with noise"]
+                             + cells + [str(total), "-"]], "reference"))
+    if with_published:
+        rows = [[r.method + (" (external)" if r.external else ""), r.size]
+                + [str(x) for x in r.tasks] + [str(r.mean), "3" if r.key else "-"]
+                for r in pub.TABLE2]
+        blocks.append(Block(f"Published: {pub.SOURCE_TABLE2}; not our measurements", rows,
+                            "published"))
+    title = "Table 2: per-task success rate on LIBERO-Goal"
+    label = meta.get("comparability")
+    if label:
+        title += f" ({label})"
+    notes = []
+    proto = meta.get("protocol") or {}
+    if proto:
+        notes.append("Protocol: " + "; ".join(
+            f"{k.split('.', 1)[-1]}={v}" for k, v in proto.items() if k != "train_seeds") + ".")
+    if len(df):
+        n = df.groupby(["method", "train_seed", "task"]).size()
+        notes.append(f"Episodes per (method, training seed, task): {int(n.min())}"
+                     + (f"-{int(n.max())}" if n.max() != n.min() else "")
+                     + ". A task without demonstrations is still evaluated (its SR shows what "
+                       "the model does without data for it).")
+    if label:
+        notes.append(f"Our rows: {label}. The published rows were trained on LIBERO's human "
+                     "demonstrations (50 per task) and evaluated on 50 episodes x 600 steps.")
+    notes.append(f"Published block: {pub.TABLE2_NOTE}")
+    return Table("table2", title, cols, blocks, notes, "ll" + "r" * (N_LIBERO_TASKS + 2))
+
+
 def experiment_tables(experiment: str, df: pd.DataFrame, published: bool = True,
                       meta: dict | None = None) -> list[Table]:
     """The tables of one experiment's rows (the report's and the terminal's); ``meta`` is the
@@ -516,6 +594,8 @@ def experiment_tables(experiment: str, df: pd.DataFrame, published: bool = True,
         return [scaling_spec(df, scaling_models(meta or {}))]
     if experiment == "table1":
         return [table1_spec(df, with_published=published)]
+    if experiment == "table2":
+        return [table2_spec(df, meta, with_published=published)]
     if experiment == "table3":
         return [table3_spec(df)]
     if experiment == "closeloop":
