@@ -137,9 +137,15 @@ def _preset_sections(preset: str, env: str) -> dict[str, dict[str, Any]]:
         }
     if preset == "quick":
         data = dict(episodes=200, episode_steps=200, resolution=64, workers=2)
-        # Reacher: the paper's 5e-5 is for 10 epochs of a large dataset; 800 steps need more.
+        # Reacher: the paper's 5e-5 is for 10 epochs of a large dataset; our steps need more.
         train = dict(max_steps=800, batch_size=64, val_every=200,
                      lr=5e-4 if env != "reacher" else 3e-4)
+        if env == "reacher":
+            # i.i.d. random torques give the IDM a weak signal: the state oracle reaches 40 %
+            # after 800 steps and 100 % after 3200 (docs/fidelity.md). Antialiased frames keep
+            # the 1-2 px arm visible at 64 px (a linear state probe: R^2 0.82 vs 0.78).
+            train.update(max_steps=3200)
+            data.update(supersample=4)
         if env == "cube":
             # OGBench's arm meshes render at ~17 frames/s here: rendering only the frames that
             # training reads (every frame_skip-th) buys 5x the episodes for the same time.
