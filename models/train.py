@@ -16,7 +16,7 @@ trained), the random states after the last trained step and the wall time so far
 run is bit-identical to an uninterrupted one on the CPU. Checkpoints are written atomically in
 their own folder (a unique temporary name, then a rename), never through the system temp folder.
 Ctrl-C or SIGTERM during training stops at the end of the current step and saves a checkpoint (a
-second one stops at once).
+second Ctrl-C stops at once).
 
 The checkpoint is self-contained: its hyperparameters are the module's config sections as plain
 dicts, validated by ``models.config`` when ``load_module`` rebuilds it.
@@ -344,7 +344,7 @@ def _callback_classes():
 @contextlib.contextmanager
 def _stop_at_step_end(state):
     """While training: Ctrl-C or SIGTERM asks ``state`` to stop at the end of the current step
-    (a consistent checkpoint); a second one stops at once. ``state.install_signals`` puts the
+    (a consistent checkpoint); a second Ctrl-C stops at once. ``state.install_signals`` puts the
     handlers in place once Lightning has registered its own (its SIGTERM handler would stop the
     run at places that do not resume exactly); on exit the handlers from before are back. A
     signal the process ignores (SIGINT in a pool worker, whose parent stops it) stays ignored."""
@@ -354,11 +354,11 @@ def _stop_at_step_end(state):
 
     def handler(signum, frame):
         note_signal(signum)
-        if state.stop:
-            raise KeyboardInterrupt
+        if state.stop and signum == signal.SIGINT:  # Ctrl-C twice; a repeated SIGTERM (the
+            raise KeyboardInterrupt                 # group's and the parent's) is the same ask
         state.stop = True
         print("stopping at the end of this training step (saving a checkpoint); "
-              "interrupt again to stop at once", file=sys.stderr, flush=True)
+              "Ctrl-C again to stop at once", file=sys.stderr, flush=True)
 
     old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
 

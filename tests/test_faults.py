@@ -520,14 +520,24 @@ def test_two_trainings_of_one_model_at_once_train_it_once(tmp_path, smoke_runs, 
 
 
 @pytest.mark.faults
-def test_sigterm_stops_a_run_and_its_workers_promptly_and_it_resumes(tmp_path, uninterrupted):
+@pytest.mark.parametrize("to", ["command", "group"])
+def test_sigterm_stops_a_run_and_its_workers_promptly_and_it_resumes(to, tmp_path,
+                                                                     uninterrupted):
+    """SIGTERM to the command only (a container runtime) or to its process group (timeout,
+    Slurm): the workers stop within seconds, the training at the end of a step with a
+    checkpoint; the same command then finishes with the uninterrupted run's results."""
     runs = tmp_path / "runs"
     args = ("run", "table1", *T, "--method", "rwm", *COLLECT, *TRAIN, *EVAL, "--workers", "2")
     p = _start(*args, runs=runs)
     _wait_for(p, lambda: any(runs.glob("models/*/checkpoints/last.ckpt")))
     t0 = time.monotonic()
-    os.kill(p.pid, signal.SIGTERM)  # the command only, as a container runtime does
+    if to == "command":
+        os.kill(p.pid, signal.SIGTERM)
+    else:
+        os.killpg(p.pid, signal.SIGTERM)
     rc, out = _finish(p, timeout=120)
+    assert (any(runs.glob("models/*/checkpoints/interrupted.ckpt"))
+            or any(runs.glob("models/*/model.ckpt"))), out  # stopped at a step's end
     assert rc == 128 + signal.SIGTERM, out
     print(f"stopped {time.monotonic() - t0:.1f} s after SIGTERM")
     assert time.monotonic() - t0 < 60, "not prompt"
