@@ -90,7 +90,7 @@ def _check(python: str) -> str:
         return f"no LIBERO interpreter at {python}"
     try:
         out = subprocess.run([python, "-c", "import libero.libero, robosuite, mujoco"],
-                             capture_output=True, text=True, timeout=120)
+                             capture_output=True, text=True, timeout=1800)
     except (OSError, subprocess.SubprocessError) as e:
         return f"{python} does not run ({e})"
     if out.returncode:
@@ -171,10 +171,10 @@ class Worker:
         if p.poll() is None:
             try:
                 self._proto.send(p.stdin, ("exit", {}))
-                p.wait(timeout=10)
+                p.wait(timeout=60)
             except (OSError, EOFError, subprocess.TimeoutExpired, ValueError):
-                p.kill()
-                p.wait(timeout=10)
+                p.kill()  # SIGKILL to our own child, then reap it (however slow the machine)
+                p.wait()
         for f in (p.stdin, p.stdout):
             try:
                 f.close()
