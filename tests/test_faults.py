@@ -32,6 +32,20 @@ VOLATILE = ("wall_s", "date", "git_commit")
 commit, when one lands between the two runs)."""
 
 
+@pytest.fixture(autouse=True)
+def _global_random_state_kept():
+    """Resumed trainings restore random states from checkpoints: leave the others' as found."""
+    import random
+
+    import numpy as np
+
+    saved = torch.get_rng_state(), np.random.get_state(), random.getstate()
+    yield
+    torch.set_rng_state(saved[0])
+    np.random.set_state(saved[1])
+    random.setstate(saved[2])
+
+
 def harness(*args: str):
     return CliRunner().invoke(app, list(args))
 

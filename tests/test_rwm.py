@@ -10,6 +10,7 @@ B, K, L, D, A = 2, 2, 3, 4, 6  # batch, history, segment, latent, action block
 
 
 def test_construction_endpoints_and_schedule():
+    torch.manual_seed(0)  # unseeded, a value near 0 can fail allclose's default atol
     z_t, z_u = torch.randn(B, D), torch.randn(B, D)
     path = construct(z_t, z_u, L)  # (B, L+1, D)
     assert torch.allclose(path[:, 0], z_t) and torch.allclose(path[:, -1], z_u)
