@@ -3,7 +3,9 @@
 Latency does not depend on the weights, so the modules are built untrained from the preset's
 config (no dataset, no training) and fed PlanContexts of random images. For each method and for
 a batch of 1 episode and of ``episodes_batch`` episodes this measures the wall time of one
-``planner.plan(ctx)`` call (median over ``repeats`` calls after one warm-up call) and divides it
+``planner.plan(ctx)`` call (the median over at least ``repeats`` calls after a warm-up call; a
+fast planner gets more calls, about TIMED_S seconds of them, so that a busy machine's hiccups do
+not decide its median) and divides it
 by the env steps that call's plan executes (the length of the returned action sequence: RWM
 ``plan.h``, LeWM ``cem_receding * frame_skip``, GC-IDM 1). Ratios are against RWM at the same
 batch size, measured in the same process.
@@ -89,6 +91,19 @@ def _planners(cfg: Config, action_dim: int, device: str) -> list[tuple[str, obje
     ]
 
 
+TIMED_S = 0.5
+"""Seconds of timed calls a fast planner gets (at most MAX_CALLS calls)."""
+MAX_CALLS = 400
+
+
+def _calls(planner, ctx: PlanContext, repeats: int) -> int:
+    """How many timed calls: ``repeats``, or more when one call (timed here once) is fast."""
+    t0 = time.perf_counter()
+    planner.plan(ctx)
+    once = time.perf_counter() - t0
+    return int(min(MAX_CALLS, max(repeats, TIMED_S // max(once, 1e-6))))
+
+
 def _time(planner, contexts: list[PlanContext], device: str) -> tuple[float, float, int]:
     """(median wall seconds per plan call, median process CPU seconds per call, env steps the
     plan executes) over ``contexts[1:]``, after a warm-up call on ``contexts[0]``. CPU time is
@@ -128,17 +143,18 @@ def bench_plan(cfg: Config, episodes_batch: int = 10, repeats: int = 5,
     for n in sorted({1, max(1, episodes_batch)}):
         base = None
         for label, planner in planners:
+            calls = _calls(planner, _replans(cfg, n, planner.history, 1, a_low, a_high, noop,
+                                             rng)[0], max(1, repeats))
             if label.endswith("episode start"):  # new episodes at every call: nothing cached
                 ctxs = [_replans(cfg, n, planner.history, 1, a_low, a_high, noop, rng)[0]
-                        for _ in range(max(1, repeats) + 1)]
+                        for _ in range(calls + 1)]
             else:
-                ctxs = _replans(cfg, n, planner.history, max(1, repeats) + 1, a_low, a_high,
-                                noop, rng)
+                ctxs = _replans(cfg, n, planner.history, calls + 1, a_low, a_high, noop, rng)
             sec, cpu, steps = _time(planner, ctxs, device)
             per_step = sec / steps
             if base is None:
                 base = (sec, per_step)
-            rows.append({"method": label, "batch": n, "replan_ms": 1e3 * sec,
+            rows.append({"method": label, "batch": n, "calls": calls, "replan_ms": 1e3 * sec,
                          "replan_cpu_ms": 1e3 * cpu,
                          "env_steps_per_replan": steps, "ms_per_env_step": 1e3 * per_step,
                          "replan_x_rwm": sec / base[0], "env_step_x_rwm": per_step / base[1],
@@ -148,14 +164,14 @@ def bench_plan(cfg: Config, episodes_batch: int = 10, repeats: int = 5,
     title = (f"planning latency, {cfg.env} {cfg.preset}: {m.encoder} {cfg.data.resolution} px, "
              f"latent {m.latent_dim}, CEM {p.cem_samples}x{p.cem_iters} top {p.cem_topk} "
              f"horizon {p.cem_horizon}, {device}, {torch.get_num_threads()} threads, median of "
-             f"{repeats}")
+             f"the calls")
     t = Table(title=title)
     t.add_column("method", no_wrap=True)
-    for c in ("episodes", "ms/replan", "cpu ms/replan", "steps/replan", "ms/env step",
+    for c in ("episodes", "calls", "ms/replan", "cpu ms/replan", "steps/replan", "ms/env step",
               "replan/RWM", "step/RWM", "episodes/s"):
         t.add_column(c, justify="right")
     for r in rows:
-        t.add_row(r["method"], str(r["batch"]), f"{r['replan_ms']:.2f}",
+        t.add_row(r["method"], str(r["batch"]), str(r["calls"]), f"{r['replan_ms']:.2f}",
                   f"{r['replan_cpu_ms']:.2f}",
                   str(r["env_steps_per_replan"]), f"{r['ms_per_env_step']:.3f}",
                   f"{r['replan_x_rwm']:.1f}x", f"{r['env_step_x_rwm']:.1f}x",
@@ -167,7 +183,8 @@ def bench_plan(cfg: Config, episodes_batch: int = 10, repeats: int = 5,
                   "env steps the replan executes (for the whole batch of episodes); episodes/s = "
                   "planning only, budget env steps per episode; ratios (of wall time) against "
                   "RWM at the same batch size; cpu ms = process CPU time (all threads), the "
-                  "robust figure on a busy machine.")
+                  "robust figure on a busy machine; calls = timed calls (at least --repeats, "
+                  f"about {TIMED_S:g} s of them for a fast planner).")
     if runs is not None:
         from envs.files import write_json
 
