@@ -43,6 +43,7 @@ class EpisodeResult:
     final_distance: float
     hard: bool
     wall_s: float
+    plan_s: float = 0.0  # of wall_s, the time inside the planner (its share of the batch's calls)
     frames: list | None = None  # (H, W, 3) frames at replans, for strips
 
 
@@ -62,6 +63,7 @@ def run_episodes(env_name: str, planner, starts: np.ndarray, goals: np.ndarray, 
     results: list[EpisodeResult] = []
     for b0 in range(0, len(starts), len(envs)):
         t0 = time.perf_counter()
+        plan_wall = 0.0
         idx = list(range(b0, min(b0 + len(envs), len(starts))))
         n = len(idx)
         episode_ids = new_episode_ids(n)
@@ -110,7 +112,9 @@ def run_episodes(env_name: str, planner, starts: np.ndarray, goals: np.ndarray, 
                 action_low=a_low, action_high=a_high, noop=noop,
                 episode=episode_ids[act], step=np.full(len(act), t), history_steps=hist_steps,
             )
+            tp = time.perf_counter()
             actions = np.asarray(planner.plan(ctx))  # (len(act), T, A)
+            plan_wall += time.perf_counter() - tp
             steps = max(1, min(actions.shape[1], budget - t))
             for s in range(steps):
                 for row, j in enumerate(act):
@@ -127,6 +131,7 @@ def run_episodes(env_name: str, planner, starts: np.ndarray, goals: np.ndarray, 
                             probes[j][ts] = envs[j].probe_state().copy()
             t += steps
         wall = (time.perf_counter() - t0) / n
+        plan_s = plan_wall / n
         for j, i in enumerate(idx):
             env = envs[j]
             hard = bool(env.is_hard_goal(starts[i], goals[i]))
@@ -134,7 +139,8 @@ def run_episodes(env_name: str, planner, starts: np.ndarray, goals: np.ndarray, 
             if len(results) < keep_frames:
                 keep = [frames[j][s] for s in sorted(frames[j])][:10] + [goal_imgs[j]]
             results.append(EpisodeResult(bool(success[j]), int(first[j]),
-                                         float(env.goal_distance()), hard, wall, keep))
+                                         float(env.goal_distance()), hard, wall, plan_s,
+                                         keep))
         if progress:
             progress(len(results))
     for env in envs:

@@ -178,7 +178,8 @@ def evaluate(cfg: Config, method: str, seed: int, runs: Path) -> Path:
                 "success": [r.success for r in res],
                 "steps_to_success": [r.steps_to_success for r in res],
                 "final_distance": [r.final_distance for r in res], "hard": [r.hard for r in res],
-                "wall_s": [r.wall_s for r in res], "preset": cfg.preset, "h": cfg.plan.h,
+                "wall_s": [r.wall_s for r in res], "plan_s": [r.plan_s for r in res],
+                "preset": cfg.preset, "h": cfg.plan.h,
                 "goal_offset": ev.goal_offset, "budget": ev.budget,
                 "start_split": ev.start_split, **prov,
             })

@@ -16,9 +16,11 @@ paper, each ``holds``, ``fails`` or ``not measured``. The rules are fixed here, 
 - **RWM's probes are comparable to LeWM's** (state and action R^2 on the episode-split
   validation set): holds if, averaged over envs, RWM's R^2 is no more than 0.1 below LeWM's for
   both the state and the action probe.
-- **RWM's planning is far cheaper than CEM's**: holds if a LeWM evaluation episode takes at
-  least 10x the wall time of an RWM one (both include the same simulation and rendering, so
-  the ratio understates the planners' own ratio; ``harness bench plan`` measures that).
+- **RWM's planning is far cheaper than CEM's**: holds if the time a LeWM evaluation episode
+  spends in its planner (column ``plan_s``) is at least 10x an RWM one's, on the envs both were
+  evaluated on (rows without ``plan_s``: the episodes' wall time, which also holds the
+  simulation and rendering both share, so that ratio understates the planners' own;
+  ``harness bench plan`` measures the planners alone).
 
 SR is the INTACT aggregate (mean over eval seeds per checkpoint, then mean across training
 seeds) of :mod:`reports.aggregate`. This module needs pandas only.
@@ -152,17 +154,25 @@ def probes_comparable(probes: pd.DataFrame | None) -> Claim:
 
 
 def planning_cost(table1: pd.DataFrame | None) -> Claim:
-    claim = (f"RWM's plan is far cheaper than LeWM's CEM (an evaluation episode at least "
-             f"{SPEEDUP:g}x faster)")
+    claim = (f"RWM's plan is far cheaper than LeWM's CEM (its planning time per evaluation "
+             f"episode at least {SPEEDUP:g}x smaller)")
     paper = "no rollout, no search: one encoder call and one IDM batch per replan"
-    if table1 is None or not len(table1) or "wall_s" not in table1:
+    if table1 is None or not len(table1):
         return Claim(claim, paper, "-", NOT_MEASURED, published.PAPER)
-    w = table1.groupby("method")["wall_s"].mean()
-    if "rwm" not in w or "lewm" not in w:
+    # the time inside the planner (rows of older evaluations have only the episode's wall
+    # time, which also holds the simulation and rendering that both methods share)
+    col = "plan_s" if "plan_s" in table1 and table1["plan_s"].notna().all() else "wall_s"
+    if col not in table1:
         return Claim(claim, paper, "-", NOT_MEASURED, published.PAPER)
+    d = table1[table1["method"].isin(["rwm", "lewm"])]
+    envs = sorted(set(d.loc[d.method == "rwm", "env"]) & set(d.loc[d.method == "lewm", "env"]))
+    if not envs:
+        return Claim(claim, paper, "-", NOT_MEASURED, published.PAPER)
+    w = d[d.env.isin(envs)].groupby("method")[col].mean()  # the same envs for both
     ratio = w["lewm"] / max(w["rwm"], 1e-9)
-    ours = (f"{1000 * w['rwm']:.0f} ms (RWM) vs {1000 * w['lewm']:.0f} ms (LeWM) per episode, "
-            f"{ratio:.0f}x")
+    what = "planning" if col == "plan_s" else "wall time (with the simulation)"
+    ours = (f"{1000 * w['rwm']:.1f} ms (RWM) vs {1000 * w['lewm']:.0f} ms (LeWM) of {what} "
+            f"per episode, {ratio:.0f}x")
     return Claim(claim, paper, ours, HOLDS if ratio >= SPEEDUP else FAILS, published.PAPER)
 
 

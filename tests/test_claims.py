@@ -78,3 +78,18 @@ def test_probe_claim():
     claim = c["RWM's frozen-encoder probes are comparable to LeWM's"]
     assert claim.verdict == FAILS  # the action probe is 0.35 below
     assert "state R^2 RWM 0.80 vs LeWM 0.85" in claim.ours
+
+
+def test_planning_cost_reads_the_planners_time_when_rows_have_it():
+    """With ``plan_s`` the claim compares the time inside the planners, not the episodes' wall
+    time (which both methods spend mostly simulating)."""
+    from reports.claims import planning_cost
+
+    d = _episodes({("pusht", "rwm"): 0.5, ("pusht", "lewm"): 0.5})
+    d["wall_s"] = 1.0  # the simulation dominates: a wall-time ratio of 1
+    d["plan_s"] = np.where(d["method"] == "rwm", 0.002, 0.3)
+    c = planning_cost(d)
+    assert c.verdict == HOLDS and "150x" in c.ours and "planning" in c.ours
+    d["plan_s"] = np.where(d["method"] == "rwm", 0.1, 0.3)  # 3x: fails
+    assert planning_cost(d).verdict == FAILS
+    assert planning_cost(d.drop(columns="plan_s")).verdict == FAILS  # wall time: 1x

@@ -215,3 +215,23 @@ def test_evaluation_and_probes_run_on_the_training_device(tmp_path, smoke_cfg):
     for final, rows in (("eval", "episodes.parquet"), ("probe", "probes.parquet")):
         df = pd.read_parquet(build(cfg, "rwm", 0, tmp_path, final) / rows)
         assert df.device.str.startswith("cuda").all(), (final, df.device.iloc[0])
+
+
+def test_planning_time_is_the_planners_share_of_the_episode():
+    """``plan_s`` is the time inside ``planner.plan`` per episode: part of its wall time, and it
+    grows with a slow planner while the rest of the episode does not."""
+    import time
+
+    class Slow(PassThrough):
+        def plan(self, ctx):
+            time.sleep(0.05)
+            return super().plan(ctx)
+
+    starts, goals = np.array([[30.0, 150.0]] * 2), np.array([[60.0, 150.0]] * 2)
+    fast = run_episodes("tworoom", PassThrough(), starts, goals, resolution=32, budget=50,
+                        goal_offset=25, num_envs=2)
+    slow = run_episodes("tworoom", Slow(), starts, goals, resolution=32, budget=50,
+                        goal_offset=25, num_envs=2)
+    assert all(0 <= r.plan_s <= r.wall_s for r in fast + slow)
+    # one replan for a batch of 2: each episode's share is half the sleep
+    assert all(r.plan_s >= 0.025 for r in slow) and all(r.plan_s < 0.025 for r in fast)
