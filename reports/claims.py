@@ -161,10 +161,12 @@ def planning_cost(table1: pd.DataFrame | None) -> Claim:
         return Claim(claim, paper, "-", NOT_MEASURED, published.PAPER)
     # the time inside the planner (rows of older evaluations have only the episode's wall
     # time, which also holds the simulation and rendering that both methods share)
-    col = "plan_s" if "plan_s" in table1 and table1["plan_s"].notna().all() else "wall_s"
-    if col not in table1:
-        return Claim(claim, paper, "-", NOT_MEASURED, published.PAPER)
     d = table1[table1["method"].isin(["rwm", "lewm"])]
+    timed = d[d["plan_s"].notna()] if "plan_s" in d else d.iloc[:0]
+    col = "plan_s" if set(timed["method"]) == {"rwm", "lewm"} else "wall_s"
+    d = timed if col == "plan_s" else d
+    if col not in d:
+        return Claim(claim, paper, "-", NOT_MEASURED, published.PAPER)
     envs = sorted(set(d.loc[d.method == "rwm", "env"]) & set(d.loc[d.method == "lewm", "env"]))
     if not envs:
         return Claim(claim, paper, "-", NOT_MEASURED, published.PAPER)

@@ -93,3 +93,7 @@ def test_planning_cost_reads_the_planners_time_when_rows_have_it():
     d["plan_s"] = np.where(d["method"] == "rwm", 0.1, 0.3)  # 3x: fails
     assert planning_cost(d).verdict == FAILS
     assert planning_cost(d.drop(columns="plan_s")).verdict == FAILS  # wall time: 1x
+    # older rows (no plan_s) beside newer ones: the timed rows decide
+    d["plan_s"] = np.where(d["method"] == "rwm", 0.002, 0.3)
+    old = d.assign(env="cube", plan_s=np.nan)
+    assert "150x" in planning_cost(pd.concat([d, old], ignore_index=True)).ours
