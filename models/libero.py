@@ -28,6 +28,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import sys
 import time
 from pathlib import Path
 from typing import Literal
@@ -337,6 +338,25 @@ class LiberoDataModule(L.LightningDataModule):
 
 
 # --- training and loading -----------------------------------------------------------------------
+def _progress_lines(label: str, total: int, every: int = 10):
+    """A Lightning callback printing one line per ``every`` % of the steps (logs, pipes: where
+    Lightning's bar would be one long line)."""
+    class Lines(L.Callback):
+        def __init__(self):
+            self.t0, self.next = time.perf_counter(), 1
+
+        def on_train_batch_end(self, trainer, *args):
+            step = trainer.global_step
+            if step * 100 >= self.next * every * total or step == total:
+                dt = time.perf_counter() - self.t0
+                eta = dt / max(step, 1) * (total - step)
+                print(f"{label}: {step}/{total} steps ({dt:.0f}s, ETA {eta:.0f}s)",
+                      file=sys.stderr, flush=True)
+                self.next = step * 100 // (every * total) + 1
+
+    return Lines()
+
+
 def train(method: str, ds, out: Path, *, model: LiberoModelConfig, train: TrainConfig,
           seed: int) -> Path:
     """Train ``method`` on the demonstrations ``ds`` into ``out`` (config.json, model.pt,
@@ -362,9 +382,11 @@ def train(method: str, ds, out: Path, *, model: LiberoModelConfig, train: TrainC
     write_json(out / "status.json", {"state": "running"})
     module = MODULES[method](**kwargs)
     module.set_stats(dm.stats)
+    tty = sys.stderr.isatty()
     trainer = L.Trainer(max_steps=total, max_epochs=-1, precision=train.precision,
                         gradient_clip_val=train.grad_clip, accelerator="auto", devices=1,
-                        logger=False, enable_checkpointing=False, enable_progress_bar=False,
+                        callbacks=[] if tty else [_progress_lines(f"train {method}", total)],
+                        logger=False, enable_checkpointing=False, enable_progress_bar=tty,
                         enable_model_summary=False, num_sanity_val_steps=0,
                         val_check_interval=max(1, min(train.val_every, total)),
                         check_val_every_n_epoch=None, default_root_dir=out)

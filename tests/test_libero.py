@@ -100,7 +100,7 @@ def _tiny_dataset(root, episodes=4, steps=30):
 
 
 @pytest.mark.parametrize("method", ["rwm_libero", "bc_libero"])
-def test_train_and_load_on_a_tiny_dataset(tmp_path, method):
+def test_train_and_load_on_a_tiny_dataset(tmp_path, method, capsys):
     from envs.libero import episode_tasks
     from models.config import TrainConfig
     from models.libero import load, train
@@ -112,6 +112,7 @@ def test_train_and_load_on_a_tiny_dataset(tmp_path, method):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["steps"] == 3 and json.loads((out / "status.json").read_text())["state"] \
         == "done"
+    assert f"train {method}: 3/3 steps" in capsys.readouterr().err  # progress off a terminal
     m = load(out)
     assert m.method == method and not m.training
     assert float(m.action_std.mean()) != 1.0  # the data's statistics travel with the weights
