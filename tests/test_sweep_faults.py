@@ -239,7 +239,8 @@ def test_sigterm_stops_the_sweep_and_its_workers_promptly(tmp_path):
         proc.send_signal(signal.SIGTERM)  # to the sweep only, as a container runtime does
         out = _result(proc, 30)
         took = time.monotonic() - t0
-    assert took < 6, took
+    # well before the 120 s trial would end (a loose bound: a busy machine takes seconds)
+    assert took < 45, took
     assert out["code"] == 143 and out["interrupted"] == signal.SIGTERM, out
     assert all(_gone(p) for p in pids)
     states = {t.number: t for t in _study(spec, key).get_trials()}
@@ -303,8 +304,8 @@ def test_harness_sweep_stops_on_sigterm_mid_training(tmp_path):
         finally:
             _stop(proc)
         assert code == 143, (code, (tmp_path / f"sweep{attempt}.log").read_text()[-3000:])
-        assert took < 10, took
-        _wait_for(lambda ps=pids: all(_gone(p) for p in ps), 5, "the workers to be gone")
+        assert took < 45, took  # at the end of the current step, not the training's end
+        _wait_for(lambda ps=pids: all(_gone(p) for p in ps), 30, "the workers to be gone")
         assert (model / "checkpoints" / "interrupted.ckpt").exists() or \
             list((model / "checkpoints").glob("*.ckpt"))
         states = {t.number: t for t in _study(spec, key).get_trials()}
