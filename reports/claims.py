@@ -104,7 +104,15 @@ def above(table1: pd.DataFrame | None, other: str, label: str) -> Claim:
                  published.SOURCE_TABLE1)
 
 
+def _rwm_rows(d: pd.DataFrame | None) -> pd.DataFrame | None:
+    """RWM's rows (an ablation's folder also holds the oracle trained with each setting)."""
+    if d is None or not len(d) or "method" not in d:
+        return d
+    return d[d["method"] == "rwm"]
+
+
 def table3_order(table3: pd.DataFrame | None) -> Claim:
+    table3 = _rwm_rows(table3)
     d = table3[table3["env"] == "pusht"] if table3 is not None and len(table3) else None
     sr = {k[0]: v for k, v in _sr(d, ("tag",)).items()}
     paper = ", ".join(f"{k} {v}" for k, v in published.TABLE3.items())
@@ -124,7 +132,7 @@ def table3_order(table3: pd.DataFrame | None) -> Claim:
 
 
 def closeloop_order(closeloop: pd.DataFrame | None) -> Claim:
-    sr = _sr(closeloop, ("env", "h"))
+    sr = _sr(_rwm_rows(closeloop), ("env", "h"))
     h5, h25 = sr.get(("macro", 5)), sr.get(("macro", 25))
     paper = f"macro h=5 {published.CLOSELOOP_MACRO[5]}, h=25 {published.CLOSELOOP_MACRO[25]}"
     verdict = NOT_MEASURED if h5 is None or h25 is None else (HOLDS if h5 > h25 else FAILS)

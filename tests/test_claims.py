@@ -52,9 +52,11 @@ def test_table1_claims():
 
 
 def test_table3_and_closeloop_claims():
+    # the oracle's rows beside RWM's (Table 3 trains both per loss set) must not count
     t3 = _episodes({("pusht", "rwm", "int"): 0.9, ("pusht", "rwm", "int+enc"): 0.9,
                     ("pusht", "rwm", "int+consist"): 0.65, ("pusht", "rwm", "all"): 0.9,
-                    ("pusht", "rwm", "enc+consist"): 0.5})
+                    ("pusht", "rwm", "enc+consist"): 0.5, ("pusht", "oracle", "int"): 0.1,
+                    ("pusht", "oracle", "enc+consist"): 0.9})
     cl = _episodes({("pusht", "rwm", "h5"): 0.9, ("pusht", "rwm", "h25"): 0.6,
                     ("cube", "rwm", "h5"): 0.8, ("cube", "rwm", "h25"): 0.8})
     c = _by_claim(ledger({"table3": t3, "closeloop": cl}))
