@@ -247,6 +247,7 @@ def check_cell(cfg: Config, method: str, final: str) -> None:
     """The ranges that depend on what a cell runs (its method and last stage), checked before any
     work starts; a ConfigError names the fields. A field no stage of the cell reads is never
     checked (a GC-IDM horizon does not stop an RWM run)."""
+    from models.config import check_logger
     from models.methods import METHODS
 
     d = cfg.data
@@ -255,6 +256,7 @@ def check_cell(cfg: Config, method: str, final: str) -> None:
         spec = METHODS[method]
         seg = getattr(cfg, spec.section).segment
         field = "gcidm.gcidm_max_horizon" if spec.section == "gcidm" else f"{spec.section}.segment"
+        check_logger(cfg.train.logger)  # an optional logger's package is installed
         if seg * fs > d.episode_steps:
             raise ConfigError(f"{field}={seg} model steps x model.frame_skip={fs} = {seg * fs} "
                               f"env steps do not fit in an episode of data.episode_steps="

@@ -35,8 +35,12 @@ from pathlib import Path
 from harness.config import Config, stable_hash, to_dict
 
 DEFAULT_RUNS = "runs"
-TRAIN_RUNTIME = ("num_workers", "threads", "val_every")
-"""``train`` fields that do not change the trained weights (left out of model keys)."""
+TRAIN_RUNTIME = ("num_workers", "threads", "val_every", "accelerator", "strategy", "logger",
+                 "devices")
+"""``train`` fields left out of model keys as they are: those that do not change the trained
+weights (where the logs go, the strategy, which device type runs it, as an ``auto`` accelerator
+already did) and ``devices``, which is added when it is not 1 (several data-parallel processes
+train on a larger effective batch), so the keys of one-device runs stay what they were."""
 EVAL_RUNTIME = ("num_envs", "strips", "train_seeds")
 """``eval`` fields that do not change an evaluation's rows (left out of eval keys)."""
 
@@ -101,6 +105,8 @@ def model_key(cfg: Config, method: str, seed: int) -> dict:
     spec = spec_of(method)
     model = {k: v for k, v in to_dict(cfg.model).items() if k not in spec.ignores}
     train = {k: v for k, v in to_dict(cfg.train).items() if k not in TRAIN_RUNTIME}
+    if cfg.train.devices != 1:  # data-parallel: devices x batch_size per step
+        train["devices"] = cfg.train.devices
     key = {"data": data_key(cfg), "method": method, "model": model,
            spec.section: to_dict(getattr(cfg, spec.section)), "train": {**train, "seed": seed}}
     if spec.trains_on:

@@ -142,6 +142,21 @@ class TrainConfig(Section):
     """DataLoader worker processes."""
     threads: int = Field(0, ge=0)
     """torch threads for training (0: leave torch's default)."""
+    accelerator: Literal["auto", "cpu", "gpu", "cuda", "mps"] = "auto"
+    """Lightning accelerator: ``auto`` (a visible GPU, else the CPU), ``cpu``, ``gpu``/``cuda``
+    or ``mps``. Evaluation and probes run on the device the model trained on."""
+    devices: int = Field(1, ge=1)
+    """Devices of one training (GPUs, or CPU processes with ``accelerator=cpu``). Above 1 the
+    training is data-parallel (``strategy=ddp``, one process per device): each process takes
+    ``batch_size`` segments, so one step sees ``devices x batch_size`` and an epoch has
+    ``devices`` times fewer steps (part of the model key when not 1)."""
+    strategy: Literal["auto", "ddp"] = "auto"
+    """Lightning strategy: ``auto`` (one device; ``ddp`` when devices > 1) or ``ddp`` (one
+    process per device, gradients all-reduced; Lightning's DDPStrategy)."""
+    logger: Literal["csv", "tensorboard", "wandb"] = "csv"
+    """Where training logs go besides ``metrics.csv`` (always written, the harness reads it):
+    ``csv`` (only it), ``tensorboard`` (``<run>/tensorboard/``, extra ``.[tensorboard]``) or
+    ``wandb`` (``<run>/wandb/``, offline unless ``WANDB_MODE=online``; extra ``.[wandb]``)."""
 
 
 class PlanConfig(Section):
@@ -163,3 +178,21 @@ class PlanConfig(Section):
     cem_receding: int = Field(5, ge=1)
     """LeWM: model steps of each CEM plan executed before replanning (5 blocks = 25 env
     steps)."""
+
+
+LOGGER_EXTRAS = {"tensorboard": ("tensorboard", "tensorboardX"), "wandb": ("wandb",)}
+"""``train.logger`` -> the modules of which one must be importable (the extra that installs it
+has the logger's name: ``pip install -e '.[tensorboard]'``)."""
+
+
+def check_logger(name: str) -> None:
+    """A ConfigError naming the extra to install when ``train.logger=name`` cannot import its
+    package."""
+    import importlib.util
+
+    from envs.config import ConfigError
+
+    mods = LOGGER_EXTRAS.get(name, ())
+    if mods and not any(importlib.util.find_spec(m) for m in mods):
+        raise ConfigError(f"train.logger={name} needs the {mods[0]} package: pip install -e "
+                          f"'.[{name}]' (or choose train.logger=csv)")

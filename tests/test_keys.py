@@ -26,7 +26,8 @@ SHARED = {"model.encoder", "model.latent_dim", "model.cnn_width", "model.latent_
           "model.frame_skip", "model.history"}
 TRAIN = {"train.max_steps", "train.epochs", "train.batch_size", "train.lr", "train.weight_decay",
          "train.warmup_frac", "train.grad_clip", "train.precision", "train.val_frac",
-         "train.heldout_frac"}  # not val_every, num_workers, threads
+         "train.heldout_frac", "train.devices"}  # not val_every, num_workers, threads,
+# accelerator, strategy, logger (devices: the effective batch; left out when 1, see below)
 RWM = {"rwm.idm_hidden", "rwm.segment", "rwm.segment_min", "rwm.loss_int", "rwm.loss_enc", "rwm.loss_consist",
        "rwm.lambda_enc", "rwm.lambda_consist", "rwm.consist_stopgrad"}
 LEWM = {"lewm.segment", "lewm.pred_layers", "lewm.pred_heads", "lewm.pred_dim_head",
@@ -139,3 +140,17 @@ def test_heldout_evaluations_depend_on_the_held_out_fraction(base):
 def test_probe_key(method, base):
     assert _changed_by(lambda c: probe_dir(c, method, 0, RUNS), base) == \
         MODEL_KEY[method] | PROBE
+
+
+def test_one_device_keys_are_those_of_before(base):
+    """The GPU and logger fields keep the keys of one-device runs as they were: the model key
+    holds ``devices`` only when it is not 1, and never the accelerator, strategy or logger."""
+    from harness.runs import model_key
+
+    key = model_key(base, "rwm", 0)["train"]
+    assert not {"accelerator", "devices", "strategy", "logger"} & set(key)
+    for o in ("train.accelerator=cpu", "train.strategy=ddp", "train.logger=tensorboard"):
+        assert model_dir(apply_overrides(base, [o]), "rwm", 0, RUNS) == model_dir(base, "rwm", 0,
+                                                                                  RUNS)
+    two = apply_overrides(base, ["train.devices=2"])
+    assert model_key(two, "rwm", 0)["train"]["devices"] == 2
