@@ -126,14 +126,23 @@ def fatal(e: BaseException) -> Fatal | None:
     return None
 
 
-def preflight(jobs: list[Job]) -> None:
+def preflight(jobs: list[Job], devices: bool = True) -> None:
     """Check the inputs of the jobs still to do that exist already, before any work starts: each
     dataset against its checksums (once per dataset, see ``envs.dataset``) and each finished
-    model's run folder and checkpoint. Raises :class:`Fatal` naming the damaged file."""
+    model's run folder and checkpoint; with ``devices``, that this machine has the devices of
+    the trainings still to do (not where other machines train them, as on a cluster). Raises
+    :class:`Fatal` naming the damaged file or the missing device."""
     from envs import ENVS
     from envs.dataset import TrajectoryDataset
-    from models.train import CheckpointError, read_checkpoint
+    from models.train import CheckpointError, check_devices, read_checkpoint
 
+    if devices:
+        for j in jobs:
+            if j.kind == "train" and not is_done("train", j.folder):
+                try:
+                    check_devices(j.cfg.train)
+                except ConfigError as e:
+                    raise Fatal(str(e)) from None
     kinds = {j.folder: j.kind for j in jobs}
     needed = {d for j in jobs if not is_done(j.kind, j.folder) for d in j.deps}
     for folder in sorted(needed, key=str):

@@ -59,11 +59,14 @@ class EpochShuffle(Sampler):
     """Seeded shuffled batches of indices; a new permutation every epoch.
 
     ``start=(epoch, k)`` resumes: the first iteration of that epoch skips the k batches an
-    earlier run already trained on (the permutation depends only on the seed and the epoch)."""
+    earlier run already trained on (the permutation depends only on the seed and the epoch).
+    With ``world > 1`` (data-parallel training) a step's batch is ``world x batch_size`` indices
+    of the permutation and this process (``rank``) takes its ``batch_size`` of them."""
 
     def __init__(self, n: int, batch_size: int, seed: int, shuffle: bool = True,
-                 start: tuple[int, int] = (0, 0)):
+                 start: tuple[int, int] = (0, 0), rank: int = 0, world: int = 1):
         self.n, self.bs, self.seed, self.shuffle = n, batch_size, seed, shuffle
+        self.rank, self.world = rank, world
         self.epoch, self._skip = start[0], start
         self.sampler = self  # Lightning calls ``batch_sampler.sampler.set_epoch(epoch)``
 
@@ -77,16 +80,19 @@ class EpochShuffle(Sampler):
             perm = np.random.default_rng([self.seed, self.epoch]).permutation(self.n)
         else:
             perm = np.arange(self.n)
-        stop = self.n - self.n % self.bs if self.shuffle and self.n >= self.bs else self.n
+        step = self.bs * self.world
+        stop = self.n - self.n % step if self.shuffle and self.n >= step else self.n
         first = self._skip[1] if self._skip[0] == self.epoch else 0
         self._skip = (-1, 0)  # once
-        for i in range(first * self.bs, stop, self.bs):
-            yield perm[i: i + self.bs].tolist()
+        off = self.rank * self.bs
+        for i in range(first * step, stop, step):
+            yield perm[i + off: i + off + self.bs].tolist()
 
     def __len__(self):
-        if self.shuffle and self.n >= self.bs:
-            return self.n // self.bs
-        return -(-self.n // self.bs)
+        step = self.bs * self.world
+        if self.shuffle and self.n >= step:
+            return self.n // step
+        return -(-self.n // step)
 
 
 def _identity(batch):
@@ -96,9 +102,10 @@ def _identity(batch):
 class SegmentDataModule(L.LightningDataModule):
     def __init__(self, ds: TrajectoryDataset, *, frame_skip: int, segment: int, history: int,
                  batch_size: int, val_frac: float = 0.1, seed: int = 0, num_workers: int = 0,
-                 heldout_frac: float = 0.0):
+                 heldout_frac: float = 0.0, rank: int = 0, world: int = 1):
         super().__init__()
         self.ds, self.bs, self.seed, self.num_workers = ds, batch_size, seed, num_workers
+        self.rank, self.world = rank, world  # data-parallel training: this process's share
         self._start = (0, 0)
         self.view = SegmentView(ds, frame_skip, segment, history)
         if len(self.view) < 4:
@@ -123,8 +130,13 @@ class SegmentDataModule(L.LightningDataModule):
     @property
     def train_batches(self) -> int:
         """Optimiser steps per epoch (the last partial batch is dropped)."""
-        return len(EpochShuffle(len(self.train_set), min(self.bs, len(self.train_set)),
-                                self.seed))
+        return len(EpochShuffle(len(self.train_set), self._train_bs, self.seed,
+                                world=self.world))
+
+    @property
+    def _train_bs(self) -> int:
+        """Segments per process and step (fewer when the training split is small)."""
+        return max(1, min(self.bs, len(self.train_set) // self.world))
 
     def resume_at(self, epoch: int, batches: int) -> None:
         """The next training loader continues after ``batches`` batches of ``epoch``."""
@@ -133,10 +145,13 @@ class SegmentDataModule(L.LightningDataModule):
         self._start = (epoch, batches)
 
     def _loader(self, ds: SegmentSet, shuffle: bool, start=(0, 0)) -> DataLoader:
-        bs = min(self.bs, len(ds)) if shuffle else self.bs
+        # training batches are sharded across data-parallel processes; each validates on all
+        bs = self._train_bs if shuffle else self.bs
+        rank, world = (self.rank, self.world) if shuffle else (0, 1)
         # its own generator: making an iterator draws a seed from it, not from the global
         # random state (which then depends only on the training steps, and resumes exactly)
-        return DataLoader(ds, batch_sampler=EpochShuffle(len(ds), bs, self.seed, shuffle, start),
+        return DataLoader(ds, batch_sampler=EpochShuffle(len(ds), bs, self.seed, shuffle, start,
+                                                         rank, world),
                           collate_fn=_identity, num_workers=self.num_workers,
                           persistent_workers=self.num_workers > 0,
                           generator=torch.Generator().manual_seed(self.seed))

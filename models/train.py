@@ -54,7 +54,7 @@ from envs.files import (
     writing,
 )
 from envs.procs import note_signal
-from models.config import ModelConfig, TrainConfig
+from models.config import ModelConfig, TrainConfig, check_logger
 from models.methods import method as method_spec
 from models.methods import module_class
 
@@ -149,16 +149,20 @@ def read_metrics(run_dir: Path) -> dict[str, float]:
 
 
 # --- the pieces of an exact, atomic, resumable run ---------------------------------------------
-def _resume_point(ckdir: Path) -> tuple[Path | None, int | None, list[str]]:
+def _resume_point(ckdir: Path, set_aside: bool = True
+                  ) -> tuple[Path | None, int | None, list[str]]:
     """The checkpoint to resume from: the one with the most steps among those that load. An
-    unreadable one is renamed ``*.corrupt`` (kept for inspection). Returns the checkpoint, its
-    step and what to tell the user."""
+    unreadable one is renamed ``*.corrupt`` (kept for inspection; unless ``set_aside`` is false,
+    as in the data-parallel processes of rank > 0). Returns the checkpoint, its step and what to
+    tell the user."""
     best, best_step, notes = None, -1, []
     for p in sorted(ckdir.glob("*.ckpt"), key=lambda p: p.stat().st_mtime, reverse=True):
         try:
             step = int(read_checkpoint(p)["global_step"])
         except CheckpointError as e:
             bad = p.with_name(p.name + ".corrupt")
+            if not set_aside:
+                continue
             os.replace(p, bad)
             notes.append(f"{e}; set aside as {bad.name}")
             continue
@@ -200,6 +204,7 @@ def _callback_classes():
     from lightning.pytorch.callbacks import Callback, OnExceptionCheckpoint
     from lightning.pytorch.loggers.logger import Logger
     from lightning.pytorch.plugins.io import TorchCheckpointIO
+    from lightning.pytorch.utilities import rank_zero_only
 
     class AtomicCheckpointIO(TorchCheckpointIO):
         """Checkpoints written atomically beside their final name (Lightning's own save goes
@@ -240,6 +245,8 @@ def _callback_classes():
             self.epoch, self.batches = int(trainer.current_epoch), int(batch_idx) + 1
             self.rng = _rng_state()
             step = int(trainer.global_step)
+            if trainer.world_size > 1:  # data-parallel: every process stops at the same step
+                self.stop = trainer.strategy.reduce_boolean_decision(self.stop, all=False)
             # stop at a step whose validation (if any) has run: the resumed run does not
             # validate again at the step it resumes from; the last step ends the run anyway
             if self.stop and step % self.val_every and step < trainer.max_steps:
@@ -316,11 +323,13 @@ def _callback_classes():
         def log_hyperparams(self, params, *args, **kwargs):
             pass  # config.json holds them
 
+        @rank_zero_only
         def log_metrics(self, metrics, step=None):
             row = {k: (v.item() if isinstance(v, torch.Tensor) else v) for k, v in metrics.items()}
             row["step"] = len(self.rows) if step is None else step
             self.rows.append(row)
 
+        @rank_zero_only
         def save(self):
             if not self.rows:
                 return
@@ -397,16 +406,60 @@ def _promote(final: Path, target: Path, module, steps: int) -> None:
         os.replace(tmp, target)
 
 
+def check_devices(t: TrainConfig) -> None:
+    """A ConfigError when this machine lacks the devices ``t`` asks for (a GPU accelerator
+    without a visible GPU, more GPUs than are visible, MPS off a Mac)."""
+    gpus = torch.cuda.device_count() if torch.cuda.is_available() else 0
+    acc = t.accelerator
+    if acc in ("gpu", "cuda") and gpus == 0:
+        raise ConfigError(f"train.accelerator={acc}: no CUDA GPU visible on this machine "
+                          "(train.accelerator=cpu or auto trains on the CPU)")
+    if acc == "mps" and not torch.backends.mps.is_available():
+        raise ConfigError("train.accelerator=mps: MPS is not available on this machine")
+    if acc in ("gpu", "cuda", "auto") and gpus and t.devices > gpus:
+        raise ConfigError(f"train.devices={t.devices}: only {gpus} GPU(s) visible here "
+                          "(CUDA_VISIBLE_DEVICES)")
+
+
+def _extra_loggers(name: str, out: Path, method: str, seed: int) -> list:
+    """Lightning's own logger for ``train.logger`` (none for ``csv``), writing in ``out``."""
+    check_logger(name)
+    if name == "tensorboard":
+        from lightning.pytorch.loggers import TensorBoardLogger
+
+        return [TensorBoardLogger(save_dir=str(out), name="tensorboard", version="")]
+    if name == "wandb":
+        from lightning.pytorch.loggers import WandbLogger
+
+        online = os.environ.get("WANDB_MODE", "offline") == "online"
+        return [WandbLogger(save_dir=str(out), name=out.name, project="rwm",
+                            offline=not online, tags=[method, f"seed{seed}"])]
+    return []
+
+
+def _rank() -> int:
+    """This process's rank in a data-parallel training (0 outside one)."""
+    return int(os.environ.get("LOCAL_RANK", "0") or 0)
+
+
 def train(method: str, ds, out: Path, *, model: ModelConfig, section: Section,
-          train: TrainConfig, seed: int, trains_on: str | Path | None = None) -> Path:
+          train: TrainConfig, seed: int, trains_on: str | Path | None = None,
+          ddp_process: bool = False) -> Path:
     """Train ``method`` on dataset ``ds`` into run folder ``out``; return ``out``.
 
     ``section`` is the method's own config section (``models.methods.Method.section``);
     ``trains_on`` the finished run folder of the model it trains on, if it has one (GC-IDM on
     the frozen LeWM).
+
+    With ``train.devices > 1`` the training runs data-parallel (Lightning's DDPStrategy) in its
+    own command, ``python -m models.ddp`` (whose processes of rank > 0 Lightning starts as that
+    same command); this process waits for it, and Ctrl-C or SIGTERM stops it at the end of a
+    step as usual. ``ddp_process`` is true in those processes; only rank 0 writes the run
+    folder.
     """
     import lightning as L
     from lightning.pytorch.callbacks import ModelCheckpoint
+    from lightning.pytorch.plugins.environments import LightningEnvironment
 
     from models.data import SegmentDataModule
 
@@ -419,24 +472,32 @@ def train(method: str, ds, out: Path, *, model: ModelConfig, section: Section,
     if status.get("state") == "failed":
         raise TrainingFailed(f"{method} on {ds.env} (seed {seed}) failed before: "
                              f"{status.get('error')}; see {out} (delete it to retry)")
-    out.mkdir(parents=True, exist_ok=True)
+    check_logger(train.logger)
+    check_devices(train)
+    world = train.devices
+    rank = _rank() if ddp_process else 0
     ckdir = out / "checkpoints"
-    ckdir.mkdir(exist_ok=True)
-    for folder in (out, ckdir):  # temporary files of a killed run (the caller holds the lock)
-        remove_temporaries(folder)
     sections = {"model": model.model_dump(mode="json"),
                 spec.section: section.model_dump(mode="json"),
                 "train": train.model_dump(mode="json")}
-    write_json(out / "config.json", {"method": method, "seed": seed, **sections,
-                                     "dataset": str(ds.root), "dataset_hash": ds.content_hash,
-                                     "trains_on": str(trains_on) if trains_on else None})
+    if rank == 0:
+        out.mkdir(parents=True, exist_ok=True)
+        ckdir.mkdir(exist_ok=True)
+        for folder in (out, ckdir):  # temporary files of a killed run (the caller holds the lock)
+            remove_temporaries(folder)
+        write_json(out / "config.json", {"method": method, "seed": seed, **sections,
+                                         "dataset": str(ds.root), "dataset_hash": ds.content_hash,
+                                         "trains_on": str(trains_on) if trains_on else None})
+    if world > 1 and not ddp_process:
+        return _launch_ddp(method, ds, out, section, seed, trains_on, sections)
     if train.threads > 0:
         torch.set_num_threads(train.threads)
     L.seed_everything(seed, workers=True, verbose=False)
     m, t = model, train
     dm = SegmentDataModule(ds, frame_skip=m.frame_skip, segment=section.segment,
                            history=m.history, batch_size=t.batch_size, val_frac=t.val_frac,
-                           seed=seed, num_workers=t.num_workers, heldout_frac=t.heldout_frac)
+                           seed=seed, num_workers=t.num_workers, heldout_frac=t.heldout_frac,
+                           rank=rank, world=world)
     steps_per_epoch = dm.train_batches
     total = t.epochs * steps_per_epoch if t.epochs > 0 else t.max_steps
     kwargs = dict(**sections, resolution=ds.resolution, action_dim=ds.action_dim,
@@ -447,35 +508,47 @@ def train(method: str, ds, out: Path, *, model: ModelConfig, section: Section,
     val_every = max(1, min(t.val_every, total))
     ckpt = ModelCheckpoint(dirpath=ckdir, filename="step{step}", save_last=True, save_top_k=0,
                            every_n_train_steps=val_every, enable_version_counter=False)
-    resume, resume_step, notes = _resume_point(ckdir)
+    resume, resume_step, notes = _resume_point(ckdir, set_aside=rank == 0)
     for note in notes:
         print(f"{out.name}: {note}", file=sys.stderr, flush=True)
     logger = MetricsCSV(out / "metrics.csv")
     logger.keep_before(resume_step)
     state = ResumeState(dm, logger, val_every)
     interrupt = SafeExceptionCheckpoint(state, dirpath=ckdir, filename="interrupted")
+    strategy = "ddp" if world > 1 else t.strategy
+    if strategy == "ddp" and world == 1:
+        strategy = "auto"  # one device: nothing to synchronise (and no process group)
     trainer = L.Trainer(
         max_steps=total, max_epochs=-1, precision=t.precision, gradient_clip_val=t.grad_clip,
-        accelerator="auto", devices=1, logger=logger, plugins=[AtomicCheckpointIO()],
+        accelerator=t.accelerator, devices=world, strategy=strategy,
+        logger=[logger, *_extra_loggers(t.logger, out, method, seed)] if rank == 0 else logger,
+        # the data module shards each batch itself (resumable); LightningEnvironment: the
+        # processes are started here, whatever cluster the job runs on (Slurm's task
+        # variables describe the job, not this training)
+        use_distributed_sampler=False,
+        plugins=[AtomicCheckpointIO(), LightningEnvironment()],
         callbacks=[state, ckpt, interrupt], val_check_interval=val_every,
         check_val_every_n_epoch=None, num_sanity_val_steps=0,
         log_every_n_steps=max(1, min(10, total // 20)),
-        enable_progress_bar=sys.stderr.isatty(), enable_model_summary=False,
+        enable_progress_bar=sys.stderr.isatty() and rank == 0, enable_model_summary=False,
         default_root_dir=out,
     )
-    write_json(out / "status.json", {"state": "running", "resumed_from": str(resume or ""),
-                                     "pid": os.getpid()})
+    if rank == 0:
+        write_json(out / "status.json", {"state": "running", "resumed_from": str(resume or ""),
+                                         "pid": os.getpid()})
     try:
         with _stop_at_step_end(state), warnings.catch_warnings():
             # the loader's position is restored by ResumeState, not by Lightning
             warnings.filterwarnings("ignore", message=".*dataloader is not resumable.*")
+            warnings.filterwarnings("ignore", message=".*sync_dist=True.*")
             trainer.fit(module, datamodule=dm, ckpt_path=str(resume) if resume else None)
     except SystemExit:  # Lightning turns Ctrl-C into sys.exit(1) after its checkpoint callback
         if trainer.interrupted:
             raise KeyboardInterrupt from None
         raise
     except FloatingPointError as e:
-        write_json(out / "status.json", {"state": "failed", "error": str(e)})
+        if rank == 0:
+            write_json(out / "status.json", {"state": "failed", "error": str(e)})
         raise TrainingFailed(f"{method} on {ds.env} (seed {seed}) diverged: {e}; "
                              f"recorded as failed in {out}") from None
     if trainer.interrupted:
@@ -487,6 +560,8 @@ def train(method: str, ds, out: Path, *, model: ModelConfig, section: Section,
         raise KeyboardInterrupt
     # final validation, so the summary reflects the final weights
     trainer.validate(module, datamodule=dm, verbose=False)
+    if rank != 0:
+        return out
     metrics = {k: v for k, v in trainer.callback_metrics.items()}
     metrics = {k: float(v) for k, v in metrics.items() if k.startswith("val/")}
     if any(not math.isfinite(v) for k, v in metrics.items() if "r2" not in k):
@@ -495,11 +570,49 @@ def train(method: str, ds, out: Path, *, model: ModelConfig, section: Section,
     logger.save()
     device = trainer.strategy.root_device
     summary = {"method": method, "env": ds.env, "seed": seed, "device_type": device.type,
-               "device": device_label(device), "steps": int(trainer.global_step),
+               "device": device_label(device), "devices": world,
+               "steps": int(trainer.global_step),
                "wall_s": round(wall, 1), "segments": len(state.segments),
                "resumed_at_steps": state.segments[1:], "train_samples": len(dm.train_set),
                "val_samples": len(dm.val_set), **metrics}
     write_json(out / "summary.json", summary)
     _promote(final, out / "model.ckpt", module, total)
     write_json(out / "status.json", {"state": "done", "wall_s": wall})
+    return out
+
+
+def _launch_ddp(method: str, ds, out: Path, section: Section, seed: int,
+                trains_on: str | Path | None, sections: dict) -> Path:
+    """Run the data-parallel training of ``out`` as ``python -m models.ddp`` and wait for it.
+    Ctrl-C or SIGTERM here asks it to stop at the end of a step (it saves a checkpoint), and
+    this process raises KeyboardInterrupt once it has."""
+    import subprocess
+
+    args = {"method": method, "dataset": str(ds.root), "env_id": ds.env, "out": str(out),
+            "section_class": f"{type(section).__module__}:{type(section).__qualname__}",
+            "seed": seed, "trains_on": str(trains_on) if trains_on else None, **sections}
+    write_json(out / "ddp.json", args)
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("LOCAL_RANK", "NODE_RANK", "WORLD_SIZE", "MASTER_PORT")}
+    proc = subprocess.Popen([sys.executable, "-m", "models.ddp", str(out / "ddp.json")], env=env)
+    try:
+        rc = proc.wait()
+    except KeyboardInterrupt:
+        proc.send_signal(signal.SIGTERM)  # rank 0 stops every rank at the end of a step
+        try:
+            proc.wait(timeout=120)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        raise
+    if rc in (128 + signal.SIGINT, 128 + signal.SIGTERM, -signal.SIGINT, -signal.SIGTERM):
+        raise KeyboardInterrupt
+    status = read_json(out / "status.json", {})
+    status = status if isinstance(status, dict) else {}
+    if rc != 0 or status.get("state") != "done":
+        if status.get("state") == "failed":
+            raise TrainingFailed(f"{method} on {ds.env} (seed {seed}) failed: "
+                                 f"{status.get('error')}; recorded as failed in {out}")
+        raise TrainingFailed(f"the data-parallel training of {out} exited with code {rc} (its "
+                             "output is above); run the same command again to resume it")
     return out
