@@ -7,6 +7,9 @@ artifacts, and records a failed job (and the jobs that depend on it) instead of 
 others. With ``workers >= 1`` jobs run in a pool of spawned processes with one torch thread each
 (two 1-thread processes share a 2-core machine better than one 2-thread process); with
 ``workers=0`` they run here, one after the other (the single-cell commands and the sweeps).
+When several GPUs are visible, each pool worker gets its own (``CUDA_VISIBLE_DEVICES``; a
+training with ``train.devices=k`` gets k), so concurrent cells train and evaluate on different
+GPUs.
 
 Before any job starts, :func:`preflight` checks the inputs that already exist (datasets against
 their checksums, model checkpoints). A damaged input, a full disk or an invalid config is
@@ -102,6 +105,56 @@ def _run_job(kind: str, cfg_dict: dict, method: str, seed: int, runs: str) -> fl
     return time.perf_counter() - t0
 
 
+def visible_gpus() -> list[str]:
+    """The GPUs this process may use: the entries of ``CUDA_VISIBLE_DEVICES`` when it is set
+    (ids or UUIDs; CUDA stops at the first invalid one, such as ``-1``), else torch's count."""
+    env = os.environ.get("CUDA_VISIBLE_DEVICES")
+    if env is not None:
+        out = []
+        for d in (d.strip() for d in env.split(",")):
+            if not d or d.startswith("-"):
+                break
+            out.append(d)
+        return out
+    import torch
+
+    return [str(i) for i in range(torch.cuda.device_count())] if torch.cuda.is_available() else []
+
+
+def worker_gpus(gpus: list[str], workers: int, per_worker: int = 1) -> list[str | None]:
+    """The ``CUDA_VISIBLE_DEVICES`` of each of ``workers`` pool workers when ``gpus`` are
+    visible: with several, each worker gets its own ``per_worker`` of them (a training's
+    ``train.devices``), round-robin when there are more workers than GPU groups (then two
+    workers share a GPU); None (leave what the parent sees) with none or one GPU, or fewer than
+    ``per_worker``."""
+    per = max(1, per_worker)
+    groups = [gpus[i:i + per] for i in range(0, len(gpus) - per + 1, per)]
+    if len(gpus) < 2 or not groups:
+        return [None] * workers
+    return [",".join(groups[i % len(groups)]) for i in range(workers)]
+
+
+def _init_worker(slots: list[str | None], counter) -> None:
+    """Pool initializer: :func:`envs.procs.worker_init`, then this worker's GPUs (the next free
+    slot of :func:`worker_gpus`), set before CUDA is initialised in it."""
+    worker_init()
+    with counter.get_lock():
+        i = counter.value
+        counter.value += 1
+    gpus = slots[i % len(slots)] if slots else None
+    if gpus is not None:
+        os.environ["CUDA_VISIBLE_DEVICES"] = gpus
+
+
+def _gpu_slots(todo: list[Job], workers: int) -> list[str | None]:
+    """Each pool worker's GPUs for the jobs ``todo`` (none when every training is on the CPU)."""
+    trains = [j.cfg.train for j in todo if j.kind in ("train", "eval", "probe")]
+    if not trains or all(t.accelerator == "cpu" for t in trains):
+        return [None] * workers
+    per = max((t.devices for t in trains if t.accelerator != "cpu"), default=1)
+    return worker_gpus(visible_gpus(), workers, per)
+
+
 def _error(e: BaseException) -> str:
     return f"{type(e).__name__}: {e}"
 
@@ -184,8 +237,10 @@ def run_jobs(jobs: list[Job], runs: Path, workers: int = 0, title: str = "jobs"
         return {labels[f]: msg for f, msg in failed.items()}
     ctx = get_context("spawn")
     running: dict = {}
-    with Bar(title, len(todo)) as bar, ProcessPoolExecutor(workers, mp_context=ctx,
-                                                           initializer=worker_init) as pool:
+    slots = _gpu_slots(todo, workers)  # several GPUs visible: one (or train.devices) per worker
+    with Bar(title, len(todo)) as bar, ProcessPoolExecutor(
+            workers, mp_context=ctx, initializer=_init_worker,
+            initargs=(slots, ctx.Value("i", 0))) as pool:
         try:
             _run_pool(pool, workers, todo, done, failed, running, bar, runs)
         except BaseException:  # interrupted, or a fatal error: stop the workers now

@@ -1,0 +1,136 @@
+"""Scale-out on the CPU at tiny sizes: data-parallel training (``train.devices=2``, Lightning
+DDP over gloo), the scheduler's GPU per worker (a fake list of visible GPUs), the devices
+checked before work starts, the optional loggers (tensorboard event files, wandb offline)."""
+
+from __future__ import annotations
+
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+
+import numpy as np
+import pytest
+import torch
+from pool_helpers import env_after
+from typer.testing import CliRunner
+
+from harness.cli import app
+from harness.scheduler import _init_worker, visible_gpus, worker_gpus
+from models.data import EpochShuffle
+
+N, BS = 50, 4
+
+
+def test_epoch_shuffle_shards_each_step_across_ranks():
+    """With world=2 a step takes 2 x batch_size indices of the one-process permutation and each
+    rank its half: together they see what one process with twice the batch would."""
+    one = list(EpochShuffle(N, 2 * BS, seed=3))
+    ranks = [list(EpochShuffle(N, BS, seed=3, rank=r, world=2)) for r in (0, 1)]
+    assert len(ranks[0]) == len(ranks[1]) == len(one) == N // (2 * BS)
+    for step, (a, b) in enumerate(zip(*ranks)):
+        assert len(a) == len(b) == BS and not set(a) & set(b)
+        assert a + b == one[step]
+    assert len(EpochShuffle(N, BS, seed=3, rank=1, world=2)) == N // (2 * BS)
+    assert list(EpochShuffle(N, BS, seed=3)) == list(EpochShuffle(N, BS, seed=3, world=1))
+
+
+def test_worker_gpus():
+    four = ["0", "1", "2", "3"]
+    assert worker_gpus(four, 2) == ["0", "1"]
+    assert worker_gpus(["0", "1"], 4) == ["0", "1", "0", "1"]  # more workers: shared
+    assert worker_gpus(four, 2, per_worker=2) == ["0,1", "2,3"]
+    assert worker_gpus(four, 3, per_worker=3) == ["0,1,2"] * 3
+    assert worker_gpus(["7"], 2) == [None, None]  # one GPU: every worker sees it
+    assert worker_gpus([], 2) == [None, None]
+    assert worker_gpus(["0", "1"], 2, per_worker=4) == [None, None]
+
+
+def test_visible_gpus_follow_cuda_visible_devices(monkeypatch):
+    for env, want in (("2,3", ["2", "3"]), ("0,-1,2", ["0"]), ("", []),
+                      ("GPU-a1b2, GPU-c3d4", ["GPU-a1b2", "GPU-c3d4"])):
+        monkeypatch.setenv("CUDA_VISIBLE_DEVICES", env)
+        assert visible_gpus() == want
+
+
+def test_each_pool_worker_gets_its_own_gpu():
+    """The scheduler's pool with 2 workers and a fake pair of visible GPUs: each worker's
+    ``CUDA_VISIBLE_DEVICES`` names its own."""
+    ctx = get_context("spawn")
+    slots = worker_gpus(["0", "1"], 2)
+    with ProcessPoolExecutor(2, mp_context=ctx, initializer=_init_worker,
+                             initargs=(slots, ctx.Value("i", 0))) as pool:
+        seen = list(pool.map(env_after, ["CUDA_VISIBLE_DEVICES"] * 2))
+    assert sorted(seen) == ["0", "1"]
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has a GPU")
+def test_a_gpu_training_without_a_gpu_is_one_line(tmp_path):
+    res = CliRunner().invoke(app, ["train", "--env", "tworoom", "--preset", "smoke", "--runs",
+                                   str(tmp_path), "--set", "train.accelerator=gpu"])
+    assert res.exit_code == 2, res.output
+    lines = [ln for ln in res.output.splitlines() if ln.strip()]
+    assert lines == ["error: train.accelerator=gpu: no CUDA GPU visible on this machine "
+                     "(train.accelerator=cpu or auto trains on the CPU)"], lines
+    assert not (tmp_path / "datasets").exists()  # checked before any work starts
+
+
+def _train(cfg, ds, out, **over):
+    from models.train import train
+
+    t = cfg.train.model_copy(update=over)
+    return train("rwm", ds, out, model=cfg.model, section=cfg.rwm, train=t, seed=0)
+
+
+@pytest.mark.slow
+def test_ddp_with_two_cpu_processes(tmp_path, smoke_cfg, smoke_dataset):
+    """``train.accelerator=cpu train.devices=2``: Lightning's DDPStrategy over gloo, two
+    processes; the run folder is complete and written once, the model loads and its weights
+    are finite (about 40 s: two fresh interpreters)."""
+    from envs.files import read_json
+    from models.train import load_module
+
+    cfg, ds = smoke_cfg("tworoom"), smoke_dataset("tworoom")
+    out = _train(cfg, ds, tmp_path / "run", accelerator="cpu", devices=2, strategy="ddp")
+    summ = read_json(out / "summary.json")
+    assert summ["devices"] == 2 and summ["steps"] == cfg.train.max_steps
+    assert summ["device_type"] == "cpu"
+    assert read_json(out / "status.json")["state"] == "done"
+    module = load_module(out)
+    assert all(torch.isfinite(p).all() for p in module.parameters())
+    import pandas as pd
+
+    m = pd.read_csv(out / "metrics.csv")
+    assert m["step"].is_monotonic_increasing and "val/l_int" in m
+    assert not list(out.glob("*.tmp*")) and not list((out / "checkpoints").glob("*.tmp*"))
+
+
+def _tiny(cfg):
+    return dict(max_steps=4, val_every=2)
+
+
+def test_tensorboard_logger_writes_event_files(tmp_path, smoke_cfg, smoke_dataset):
+    pytest.importorskip("tensorboard", reason="the tensorboard extra is not installed")
+    cfg, ds = smoke_cfg("tworoom"), smoke_dataset("tworoom")
+    out = _train(cfg, ds, tmp_path / "run", logger="tensorboard", **_tiny(cfg))
+    events = list((out / "tensorboard").rglob("events.out.tfevents.*"))
+    assert events and all(e.stat().st_size > 0 for e in events)
+    assert (out / "metrics.csv").exists()  # the harness's own log is always written
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(events[0].parent))
+    acc.Reload()
+    assert any(t.startswith("train/") for t in acc.Tags()["scalars"]), acc.Tags()
+
+
+def test_wandb_logger_offline_writes_its_folder(tmp_path, smoke_cfg, smoke_dataset,
+                                                monkeypatch):
+    pytest.importorskip("wandb", reason="the wandb extra is not installed")
+    monkeypatch.delenv("WANDB_MODE", raising=False)  # offline by default
+    monkeypatch.setenv("WANDB_SILENT", "true")
+    monkeypatch.setenv("WANDB_DIR", str(tmp_path / "wandb-home"))
+    cfg, ds = smoke_cfg("tworoom"), smoke_dataset("tworoom")
+    out = _train(cfg, ds, tmp_path / "run", logger="wandb", **_tiny(cfg))
+    runs = list((out / "wandb").glob("offline-run-*"))
+    assert len(runs) == 1, list((out / "wandb").iterdir())
+    assert list(runs[0].glob("*.wandb")), list(runs[0].iterdir())
+    assert np.isfinite(float(__import__("pandas").read_csv(out / "metrics.csv")
+                             ["train/loss"].dropna().iloc[-1]))
