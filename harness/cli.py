@@ -155,7 +155,7 @@ def _build(jobs, root: Path) -> Path:
     return jobs[-1].folder
 
 
-def _run_experiment(name: str, root: Path, workers: int, **kw) -> Path:
+def _run_experiment(name: str, root: Path, workers: int, cluster=None, **kw) -> Path:
     """Plan and run an experiment, print its tables (``reports.tables``); exit code 1 when a
     cell failed."""
     from harness.experiments import plan, run
@@ -167,7 +167,7 @@ def _run_experiment(name: str, root: Path, workers: int, **kw) -> Path:
     # one command at a time builds a results folder: a second identical command waits (and says
     # so), then finds every artifact built and writes the same rows and meta.json
     with artifact_lock(p.out):
-        out = run(p, root, workers=workers)
+        out = run(p, root, workers=workers, cluster=cluster)
     rs = results.read(out)
     typer.echo(tables.protocol_line(rs.meta))
     if rs.usable:
@@ -289,20 +289,73 @@ def run_cmd(experiment: Annotated[str, typer.Argument(help="table1, table3, clos
             method: Annotated[list[str] | None, typer.Option("--method", help="Restrict to "
                                                              "these methods.")] = None,
             set_: SetOpt = None, runs: RunsOpt = None,
-            workers: Annotated[int, typer.Option(help="Parallel stage processes.")] = 2):
+            workers: Annotated[int, typer.Option(help="Parallel stage processes (with "
+                                                 "--launcher submitit-local: jobs at once).")
+                               ] = 2,
+            launcher: Annotated[str, typer.Option(
+                "--launcher", help="local (a process pool here), slurm (each stage job "
+                "submitted through submitit) or submitit-local (the same, as processes "
+                "here).")] = "local",
+            partition: Annotated[str | None, typer.Option(
+                "--partition", help="Slurm partition of the jobs.")] = None,
+            gpus_per_job: Annotated[int | None, typer.Option(
+                "--gpus-per-job", help="GPUs of each job (default 1 on Slurm; set it to "
+                "train.devices for data-parallel trainings).")] = None,
+            cpus_per_job: Annotated[int | None, typer.Option(
+                "--cpus-per-job", help="CPU cores (and torch threads) of each job (default 8 "
+                "on Slurm, 1 with submitit-local).")] = None,
+            mem_gb: Annotated[float | None, typer.Option(
+                "--mem-gb", help="Memory of each job in GB.")] = None,
+            timeout_min: Annotated[int, typer.Option(
+                "--timeout-min", help="Wall-time limit of each job, minutes (a training it "
+                "stops resumes on the next run).")] = 240,
+            max_jobs: Annotated[int, typer.Option(
+                "--max-jobs", help="Most Slurm jobs in the queue at once.")] = 64):
     """Run an experiment end to end (collect, train, evaluate or probe), skipping completed
-    stages."""
+    stages; here or on a Slurm cluster (--launcher slurm)."""
     if workers < 1:
         raise UsageError(f"--workers must be >= 1, got {workers}")
+    cluster = _cluster_options(launcher, partition, gpus_per_job, cpus_per_job, mem_gb,
+                               timeout_min, max_jobs, workers)
     if experiment == "table2":  # LIBERO-Goal: its own runner (harness.table2)
+        if cluster is not None:
+            raise UsageError("table2 runs with --launcher local only (LIBERO's own "
+                             "virtualenv)")
         from harness.cli_libero import run_table2
 
         run_table2(preset, _runs(runs), methods=method, overrides=list(set_ or []))
         return
     env = list(dict.fromkeys(env)) if env else env  # a repeated --env or --method counts once
     method = list(dict.fromkeys(method)) if method else method
-    _run_experiment(experiment, _runs(runs), workers, preset=preset, envs=env, methods=method,
-                    overrides=list(set_ or []))
+    _run_experiment(experiment, _runs(runs), workers, cluster=cluster, preset=preset, envs=env,
+                    methods=method, overrides=list(set_ or []))
+
+
+def _cluster_options(launcher: str, partition, gpus_per_job, cpus_per_job, mem_gb,
+                     timeout_min: int, max_jobs: int, workers: int):
+    """The submitit options of ``--launcher`` (None for local); bad ones are a UsageError."""
+    from harness.cluster import LAUNCHERS, ClusterOptions, check
+
+    if launcher not in LAUNCHERS:
+        raise UsageError(f"unknown --launcher {launcher!r}; choose from {', '.join(LAUNCHERS)}")
+    if launcher == "local":
+        given = [n for n, v in (("--partition", partition), ("--gpus-per-job", gpus_per_job),
+                                ("--cpus-per-job", cpus_per_job), ("--mem-gb", mem_gb))
+                 if v is not None]
+        if given:
+            where = "slurm" if given[0] == "--partition" else "slurm or submitit-local"
+            raise UsageError(f"{given[0]} applies to --launcher {where}")
+        return None
+    if partition is not None and launcher != "slurm":
+        raise UsageError("--partition applies to --launcher slurm")
+    opts = ClusterOptions(launcher, partition=partition, gpus_per_job=gpus_per_job,
+                          cpus_per_job=cpus_per_job, mem_gb=mem_gb, timeout_min=timeout_min,
+                          max_jobs=max_jobs if launcher == "slurm" else workers)
+    try:
+        check(opts)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    return opts
 
 
 # --- sweeps and the report -----------------------------------------------------------------------

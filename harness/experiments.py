@@ -256,13 +256,20 @@ def _model_facts(folder: Path, runs: Path) -> dict:
     return out
 
 
-def run(p: Plan, runs: Path, workers: int = 2) -> Path:
-    """Run a plan's jobs (``workers`` processes; 0: in this process), then gather the cells'
-    rows and strips into the results folder and write its ``meta.json``; return the folder."""
+def run(p: Plan, runs: Path, workers: int = 2, cluster=None) -> Path:
+    """Run a plan's jobs (``workers`` processes; 0: in this process; or as submitit jobs with
+    ``cluster``, a ``harness.cluster.ClusterOptions``), then gather the cells' rows and strips
+    into the results folder and write its ``meta.json``; return the folder."""
     import pandas as pd
 
     t0 = time.perf_counter()
-    failures = run_jobs(p.jobs, runs, workers, f"{p.spec.name} ({p.preset})")
+    title = f"{p.spec.name} ({p.preset})"
+    if cluster is not None:
+        from harness.cluster import run_jobs as run_cluster_jobs
+
+        failures = run_cluster_jobs(p.jobs, runs, cluster, title)
+    else:
+        failures = run_jobs(p.jobs, runs, workers, title)
     tag_keys = sorted({o.split("=", 1)[0] for extra in p.spec.tags.values() for o in extra})
     p.out.mkdir(parents=True, exist_ok=True)
     frames, cells, datasets = [], {}, {}

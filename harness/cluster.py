@@ -1,0 +1,214 @@
+"""Cells on a cluster: each stage job of an experiment as a submitit job (Slurm, or submitit's
+local executor, which runs the same code path as subprocesses of this machine).
+
+:func:`run_jobs` is the cluster counterpart of ``harness.scheduler.run_jobs``: the same jobs
+(merged, checked by ``preflight``), the same dependency order (a job is submitted once its
+inputs are complete: collect, then train, then evaluate or probe), and each job calls the same
+stage function (``harness.stages.run_stage``) that a local worker calls. The runs folder is the
+same content-addressed folder, on a filesystem shared by the submitting machine and the nodes,
+so a rerun (on any machine) skips what any machine finished, and an interrupted training
+resumes from its last checkpoint. Submitit's logs of each job go to ``<runs>/submitit/<job>/``.
+
+This command stays in the foreground and polls its jobs; Ctrl-C or SIGTERM cancels the jobs it
+submitted (a training stops at the end of its step with a checkpoint) and the same command
+resumes.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from harness.config import from_dict, to_dict
+from harness.progress import console
+from harness.scheduler import Fatal, Job, fatal, merge, preflight, visible_gpus
+from harness.stages import is_done
+
+LAUNCHERS = ("local", "slurm", "submitit-local")
+"""``harness run --launcher``: the local process pool (default), Slurm through submitit, or
+submitit's local executor (the cluster code path on this machine, as the tests use it)."""
+
+
+@dataclass(frozen=True)
+class ClusterOptions:
+    """What each submitted job asks for."""
+
+    launcher: str
+    """``slurm`` or ``submitit-local``."""
+    partition: str | None = None
+    """Slurm partition (``--partition``; default: the cluster's)."""
+    gpus_per_job: int | None = None
+    """GPUs of each job (default: 1 on Slurm; on submitit-local 1 when a GPU is visible, else
+    0). A training with ``train.devices=k`` needs k."""
+    cpus_per_job: int | None = None
+    """CPU cores of each job, also its torch threads (default: 8 on Slurm, 1 on submitit-local,
+    as the local pool's one thread per worker)."""
+    mem_gb: float | None = None
+    """Memory of each job in GB (default: the cluster's)."""
+    timeout_min: int = 240
+    """Wall-time limit of each job in minutes; a training it stops resumes when the same
+    command runs again."""
+    max_jobs: int = 64
+    """Most jobs submitted and not finished at once (submitit-local: ``--workers``)."""
+    poll_s: float = 2.0
+    """Seconds between two looks at the jobs' states."""
+
+
+def check(opts: ClusterOptions) -> None:
+    """A :class:`UsageError`-like ValueError (one line) when ``opts`` cannot run here: submitit
+    missing, or no ``sbatch`` for Slurm."""
+    if opts.launcher not in LAUNCHERS[1:]:
+        raise ValueError(f"unknown --launcher {opts.launcher!r}; choose from "
+                         f"{', '.join(LAUNCHERS)}")
+    try:
+        import submitit  # noqa: F401
+    except ImportError as e:
+        raise ValueError(f"--launcher {opts.launcher} needs the submitit package ({e}): pip "
+                         "install -e '.[cluster]'") from None
+    if opts.launcher == "slurm" and shutil.which("sbatch") is None:
+        raise ValueError("--launcher slurm: no sbatch command on this machine; run it on a "
+                         "Slurm login node (or use --launcher submitit-local to try it here)")
+    for name in ("gpus_per_job", "cpus_per_job", "max_jobs"):
+        v = getattr(opts, name)
+        if v is not None and v < (0 if name == "gpus_per_job" else 1):
+            raise ValueError(f"--{name.replace('_', '-')} must be >= "
+                             f"{0 if name == 'gpus_per_job' else 1}, got {v}")
+    if opts.timeout_min < 1:
+        raise ValueError(f"--timeout-min must be >= 1, got {opts.timeout_min}")
+
+
+def stage_job(kind: str, cfg_dict: dict, method: str, seed: int, runs: str,
+              threads: int) -> dict:
+    """One submitted job: the stage ``kind`` of one cell, through ``harness.stages.run_stage``
+    (what a local worker runs). Returns its outcome as plain values (an exception's type does
+    not survive submitit's pickled traceback): ``{"ok", "wall_s"}`` or ``{"ok": False,
+    "fatal", "error"}``."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    import torch
+
+    from envs.procs import interrupt_on_sigterm
+    from harness.logs import quiet_libraries
+    from harness.scheduler import _error
+    from harness.stages import run_stage
+
+    interrupt_on_sigterm()  # scancel's SIGTERM stops the stage (submitit bypasses it)
+    torch.set_num_threads(max(1, threads))
+    quiet_libraries()
+    t0 = time.perf_counter()
+    try:
+        run_stage(kind, from_dict(cfg_dict), method, seed, Path(runs))
+    except Exception as e:
+        f = fatal(e)
+        return {"ok": False, "fatal": f is not None, "error": str(f) if f else _error(e)}
+    return {"ok": True, "wall_s": round(time.perf_counter() - t0, 1)}
+
+
+def executor(opts: ClusterOptions, runs: Path):
+    """The submitit executor of ``opts``, logging to ``<runs>/submitit/``."""
+    import submitit
+
+    cluster = "slurm" if opts.launcher == "slurm" else "local"
+    ex = submitit.AutoExecutor(folder=str(runs / "submitit" / "%j"), cluster=cluster)
+    params = dict(name="rwm", timeout_min=opts.timeout_min, mem_gb=opts.mem_gb,
+                  cpus_per_task=_cpus(opts), gpus_per_node=_gpus(opts), tasks_per_node=1,
+                  nodes=1)
+    if cluster == "slurm" and opts.partition:
+        params["slurm_partition"] = opts.partition
+    ex.update_parameters(**params)
+    return ex
+
+
+def _cpus(opts: ClusterOptions) -> int:
+    if opts.cpus_per_job is not None:
+        return opts.cpus_per_job
+    return 8 if opts.launcher == "slurm" else 1
+
+
+def _gpus(opts: ClusterOptions) -> int:
+    if opts.gpus_per_job is not None:
+        return opts.gpus_per_job
+    if opts.launcher == "slurm":
+        return 1
+    return 1 if visible_gpus() else 0
+
+
+def run_jobs(jobs: list[Job], runs: Path, opts: ClusterOptions, title: str = "jobs"
+             ) -> dict[str, str]:
+    """Run ``jobs`` (merged) as submitit jobs in dependency order; return the failures, job
+    label -> reason (as ``harness.scheduler.run_jobs``). Raises :class:`Fatal` (after
+    cancelling the jobs it submitted) for a damaged input, a full disk or a bad config."""
+    jobs = merge(jobs)
+    preflight(jobs, devices=opts.launcher != "slurm")  # the nodes have the GPUs, not this host
+    todo = [j for j in jobs if not is_done(j.kind, j.folder)]
+    done = {j.folder for j in jobs} - {j.folder for j in todo}
+    failed: dict = {}
+    labels = {j.folder: j.label() for j in jobs}
+    if not todo:
+        return {}
+    ex = executor(opts, runs)
+    gpus, per = visible_gpus(), _gpus(opts)
+    groups = [gpus[i:i + per] for i in range(0, len(gpus) - per + 1, per)] if per else []
+    limit = opts.max_jobs
+    running: dict = {}  # submitit job -> Job
+    console.print(f"{title}: {len(todo)} job(s) to run through {opts.launcher} "
+                  f"(logs: {runs / 'submitit'})")
+    submitted = 0
+    try:
+        while todo or running:
+            for j in [j for j in todo if any(d in failed for d in j.deps)]:
+                failed[j.folder] = "dependency failed"
+                todo.remove(j)
+            for j in [j for j in todo if all(d in done for d in j.deps)]:
+                if len(running) >= limit:
+                    break
+                if opts.launcher == "submitit-local" and len(groups) > 1:  # own GPUs per job
+                    ex.update_parameters(visible_gpus=tuple(
+                        int(g) for g in groups[submitted % len(groups)] if g.isdigit()))
+                sj = ex.submit(stage_job, j.kind, to_dict(j.cfg), j.method, j.seed, str(runs),
+                               _cpus(opts))
+                submitted += 1
+                running[sj] = j
+                todo.remove(j)
+                console.print(f"submitted {j.label()} (job {sj.job_id})")
+            if not running:
+                for j in todo:
+                    failed[j.folder] = "unmet dependency"
+                break
+            time.sleep(opts.poll_s)
+            for sj in [sj for sj in running if sj.done()]:
+                j = running.pop(sj)
+                res = _outcome(sj)
+                if res.get("ok"):
+                    done.add(j.folder)
+                    console.print(f"done {j.label()} in {res.get('wall_s')} s")
+                    continue
+                if res.get("fatal"):
+                    raise Fatal(res["error"])
+                failed[j.folder] = res["error"]
+                console.print(f"[red]failed[/red] {j.label()}: {res['error']}")
+    except BaseException:  # interrupted, or a fatal error: cancel what is still running
+        for sj in running:
+            try:
+                sj.cancel(check=False)
+            except Exception as e:  # noqa: BLE001 - best effort on the way out
+                print(f"could not cancel job {sj.job_id}: {e}", file=sys.stderr)
+        raise
+    return {labels[f]: msg for f, msg in failed.items()}
+
+
+def _outcome(sj) -> dict:
+    """A finished job's outcome; a job that crashed, was killed or timed out is a failure whose
+    reason names its log."""
+    try:
+        res = sj.result()
+    except Exception as e:  # submitit's UncompletedJobError / FailedJobError
+        lines = [ln for ln in str(e).splitlines() if ln.strip()]
+        last = next((ln for ln in reversed(lines) if "Error" in ln or "error" in ln),
+                    lines[-1] if lines else type(e).__name__)
+        return {"ok": False, "fatal": False,
+                "error": f"job {sj.job_id}: {last.strip()} (log: {sj.paths.stderr})"}
+    return res if isinstance(res, dict) else {"ok": True}
