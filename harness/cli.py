@@ -500,6 +500,51 @@ def bench_plan_cmd(
                runs=_runs(runs) if runs is not None else None, device=device, threads=threads)
 
 
+@bench_app.command("gpu")
+@guarded
+def bench_gpu_cmd(
+    env: EnvOpt = "pusht",
+    preset: Annotated[str, typer.Option("--preset", help="Sizes to measure (default paper: "
+                                        "ViT-Tiny/14, 224 px, batch 128).")] = "paper",
+    method: Annotated[str, typer.Option("--method", help="rwm, lewm or oracle.")] = "rwm",
+    steps: Annotated[int, typer.Option("--steps", help="Timed training steps (after "
+                                       "3 warm-up steps).")] = 20,
+    episodes: Annotated[int, typer.Option("--episodes", help="Evaluation episodes (0: "
+                                          "eval.num_envs of the preset, one batch).")] = 0,
+    data_episodes: Annotated[int, typer.Option("--data-episodes", help="Episodes of the small "
+                                               "dataset it trains on (collected once).")] = 8,
+    device: Annotated[str, typer.Option("--device", help="cuda (default) or cpu (with "
+                                        "--preset smoke: the same measurement at a tiny "
+                                        "size).")] = "cuda",
+    set_: SetOpt = None, runs: RunsOpt = None,
+):
+    """Training images/s, peak GPU memory and evaluation episodes/s of the paper preset on one
+    GPU (the first command to run on a GPU machine)."""
+    import torch
+
+    from harness.bench_gpu import bench_gpu
+
+    if method not in ("rwm", "lewm", "oracle"):
+        raise UsageError(f"unknown --method {method!r} for bench gpu; choose from rwm, lewm, "
+                         "oracle")
+    _positive(steps=steps, data_episodes=data_episodes)
+    if episodes < 0:
+        raise UsageError(f"--episodes must be >= 0, got {episodes}")
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, ValueError):
+        raise UsageError(f"unknown --device {device!r}; e.g. cuda, cuda:1 or cpu") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise UsageError("no CUDA GPU on this machine: bench gpu measures a GPU (--device cpu "
+                         "--preset smoke runs the same measurement here at a tiny size)")
+    if dev.type not in ("cuda", "cpu"):
+        raise UsageError(f"--device {device}: bench gpu runs on cuda or cpu")
+    acc = "cpu" if dev.type == "cpu" else "gpu"
+    cfg = _config(env, preset, list(set_ or []) + [f"train.accelerator={acc}"])
+    bench_gpu(cfg, runs=_runs(runs), device=device, method=method, steps=steps,
+              episodes=episodes, data_episodes=data_episodes)
+
+
 def main():  # console-script entry point
     from envs.procs import interrupt_on_sigterm
 

@@ -134,3 +134,40 @@ def test_wandb_logger_offline_writes_its_folder(tmp_path, smoke_cfg, smoke_datas
     assert list(runs[0].glob("*.wandb")), list(runs[0].iterdir())
     assert np.isfinite(float(__import__("pandas").read_csv(out / "metrics.csv")
                              ["train/loss"].dropna().iloc[-1]))
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has a GPU")
+def test_bench_gpu_without_a_gpu_is_one_line_exit_2(tmp_path):
+    res = CliRunner().invoke(app, ["bench", "gpu", "--runs", str(tmp_path)])
+    assert res.exit_code == 2, res.output
+    assert res.output.strip().splitlines() == [
+        "error: no CUDA GPU on this machine: bench gpu measures a GPU (--device cpu --preset "
+        "smoke runs the same measurement here at a tiny size)"]
+
+
+def test_bench_gpu_on_the_cpu_at_the_smoke_size(tmp_path):
+    """``harness bench gpu --device cpu --preset smoke``: the same measurement as on a GPU
+    (training images/s, peak memory, evaluation episodes/s) at a tiny size."""
+    from harness.bench_gpu import bench_gpu
+    from harness.config import make_config
+
+    row = bench_gpu(make_config("smoke", "tworoom"), runs=tmp_path, device="cpu", steps=2,
+                    data_episodes=4)
+    assert row["images_s"] > row["samples_s"] > 0 and row["peak_gib"] > 0
+    assert row["eval_episodes"] == 2 and row["episodes_s"] > 0  # smoke: eval.num_envs=2
+    assert row["resolution"] == 32 and row["batch"] == 16 and row["encoder"] == "cnn"
+
+
+def test_evaluation_runs_on_the_device_the_model_trained_on(tmp_path, monkeypatch):
+    """``run_device``: a model trained on a GPU is evaluated (and probed) on this machine's GPU
+    when it has one, on the CPU otherwise; a CPU-trained model on the CPU."""
+    from envs.files import write_json
+    from models.train import run_device
+
+    write_json(tmp_path / "summary.json", {"device_type": "cuda"})
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert run_device(tmp_path) == torch.device("cpu")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    assert run_device(tmp_path) == torch.device("cuda")
+    write_json(tmp_path / "summary.json", {"device_type": "cpu"})
+    assert run_device(tmp_path) == torch.device("cpu")
