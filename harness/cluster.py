@@ -111,15 +111,31 @@ def executor(opts: ClusterOptions, runs: Path):
     """The submitit executor of ``opts``, logging to ``<runs>/submitit/``."""
     import submitit
 
-    cluster = "slurm" if opts.launcher == "slurm" else "local"
-    ex = submitit.AutoExecutor(folder=str(runs / "submitit" / "%j"), cluster=cluster)
+    folder = str(runs / "submitit" / "%j")
+    if opts.launcher == "submitit-local":  # its own class: it takes visible_gpus per job
+        ex = submitit.LocalExecutor(folder=folder)
+        ex.update_parameters(timeout_min=opts.timeout_min, gpus_per_node=_gpus(opts),
+                             tasks_per_node=1, nodes=1)
+        return ex
+    ex = submitit.AutoExecutor(folder=folder, cluster="slurm")
     params = dict(name="rwm", timeout_min=opts.timeout_min, mem_gb=opts.mem_gb,
                   cpus_per_task=_cpus(opts), gpus_per_node=_gpus(opts), tasks_per_node=1,
                   nodes=1)
-    if cluster == "slurm" and opts.partition:
+    if opts.partition:
         params["slurm_partition"] = opts.partition
     ex.update_parameters(**params)
     return ex
+
+
+def job_gpus(gpus: list[str], per: int, k: int) -> tuple[int, ...] | None:
+    """The GPUs of the ``k``-th job of submitit's local executor when several are visible
+    (``gpus``, ``per`` per job, round-robin over the groups, as the local pool's workers); None
+    (submitit's default: the first ``per``) with fewer than two groups or ids that are not
+    numbers (UUIDs)."""
+    groups = [gpus[i:i + per] for i in range(0, len(gpus) - per + 1, per)] if per else []
+    if len(groups) < 2 or not all(g.isdigit() for g in gpus):
+        return None
+    return tuple(int(g) for g in groups[k % len(groups)])
 
 
 def _cpus(opts: ClusterOptions) -> int:
@@ -151,7 +167,6 @@ def run_jobs(jobs: list[Job], runs: Path, opts: ClusterOptions, title: str = "jo
         return {}
     ex = executor(opts, runs)
     gpus, per = visible_gpus(), _gpus(opts)
-    groups = [gpus[i:i + per] for i in range(0, len(gpus) - per + 1, per)] if per else []
     limit = opts.max_jobs
     running: dict = {}  # submitit job -> Job
     console.print(f"{title}: {len(todo)} job(s) to run through {opts.launcher} "
@@ -165,9 +180,9 @@ def run_jobs(jobs: list[Job], runs: Path, opts: ClusterOptions, title: str = "jo
             for j in [j for j in todo if all(d in done for d in j.deps)]:
                 if len(running) >= limit:
                     break
-                if opts.launcher == "submitit-local" and len(groups) > 1:  # own GPUs per job
-                    ex.update_parameters(visible_gpus=tuple(
-                        int(g) for g in groups[submitted % len(groups)] if g.isdigit()))
+                own = job_gpus(gpus, per, submitted) if opts.launcher != "slurm" else None
+                if own is not None:  # several GPUs here: each job its own (Slurm: its node's)
+                    ex.update_parameters(visible_gpus=own)
                 sj = ex.submit(stage_job, j.kind, to_dict(j.cfg), j.method, j.seed, str(runs),
                                _cpus(opts))
                 submitted += 1

@@ -88,3 +88,20 @@ def test_slurm_without_submitit_names_the_extra(tmp_path, monkeypatch):
     assert res.exit_code == 2, res.output
     assert res.output.startswith("error: --launcher slurm needs the submitit package")
     assert "pip install -e '.[cluster]'" in res.output and "Traceback" not in res.output
+
+
+def test_local_executor_jobs_get_their_own_gpus(tmp_path):
+    """With several GPUs visible (a fake list here), each job of submitit's local executor gets
+    its own group, round-robin; one GPU or UUIDs: submitit's default. The executor takes them
+    per job (nothing is submitted here)."""
+    pytest.importorskip("submitit", reason="the cluster extra is not installed")
+    from harness.cluster import ClusterOptions, executor, job_gpus
+
+    four = ["0", "1", "2", "3"]
+    assert [job_gpus(four, 1, k) for k in range(5)] == [(0,), (1,), (2,), (3,), (0,)]
+    assert [job_gpus(four, 2, k) for k in range(3)] == [(0, 1), (2, 3), (0, 1)]
+    assert job_gpus(["5"], 1, 0) is None and job_gpus(four, 3, 0) is None
+    assert job_gpus(["GPU-a", "GPU-b"], 1, 0) is None and job_gpus([], 0, 0) is None
+    ex = executor(ClusterOptions("submitit-local", gpus_per_job=2), tmp_path)
+    ex.update_parameters(visible_gpus=job_gpus(four, 2, 1))
+    assert ex.parameters["visible_gpus"] == (2, 3) and ex.parameters["gpus_per_node"] == 2
