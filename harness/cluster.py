@@ -58,6 +58,23 @@ class ClusterOptions:
     """Seconds between two looks at the jobs' states."""
 
 
+def _submitit():
+    """The submitit module, imported without its logging setup: at import it calls
+    ``logging.config.dictConfig``, which closes every handler configured before (absl's, which
+    MuJoCo's dm_control installs, then closes the process's stderr). Its warnings reach the
+    root logger instead. Raises ImportError when it is not installed."""
+    old = os.environ.get("SUBMITIT_LOG_LEVEL")
+    os.environ["SUBMITIT_LOG_LEVEL"] = "NOCONFIG"
+    try:
+        import submitit
+    finally:
+        if old is None:
+            os.environ.pop("SUBMITIT_LOG_LEVEL", None)
+        else:
+            os.environ["SUBMITIT_LOG_LEVEL"] = old
+    return submitit
+
+
 def check(opts: ClusterOptions) -> None:
     """A :class:`UsageError`-like ValueError (one line) when ``opts`` cannot run here: submitit
     missing, or no ``sbatch`` for Slurm."""
@@ -65,7 +82,7 @@ def check(opts: ClusterOptions) -> None:
         raise ValueError(f"unknown --launcher {opts.launcher!r}; choose from "
                          f"{', '.join(LAUNCHERS)}")
     try:
-        import submitit  # noqa: F401
+        _submitit()
     except ImportError as e:
         raise ValueError(f"--launcher {opts.launcher} needs the submitit package ({e}): pip "
                          "install -e '.[cluster]'") from None
@@ -109,7 +126,7 @@ def stage_job(kind: str, cfg_dict: dict, method: str, seed: int, runs: str,
 
 def executor(opts: ClusterOptions, runs: Path):
     """The submitit executor of ``opts``, logging to ``<runs>/submitit/``."""
-    import submitit
+    submitit = _submitit()
 
     folder = str(runs / "submitit" / "%j")
     if opts.launcher == "submitit-local":  # its own class: it takes visible_gpus per job

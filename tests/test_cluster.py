@@ -5,6 +5,7 @@ pool, a rerun that submits nothing, and bad launcher options as one line with ex
 from __future__ import annotations
 
 import sys
+from importlib.util import find_spec
 
 import pandas as pd
 import pytest
@@ -14,6 +15,8 @@ from harness.cli import app
 
 RESTRICT = ("table1", "--preset", "smoke", "--env", "tworoom", "--method", "rwm")
 VOLATILE = ["wall_s", "date", "git_commit"]
+needs_submitit = pytest.mark.skipif(find_spec("submitit") is None,
+                                    reason="the cluster extra (submitit) is not installed")
 
 
 def harness(*args: str):
@@ -26,12 +29,12 @@ def _rows(out: str) -> pd.DataFrame:
         ["method", "eval_seed", "episode"]).reset_index(drop=True)
 
 
+@needs_submitit
 @pytest.mark.slow
 def test_submitit_local_gives_the_local_launchers_rows_and_a_rerun_submits_nothing(tmp_path):
     """table1 at the smoke preset on TwoRoom (RWM and the two floors: 5 jobs) through
     submitit's local executor, and through the local pool in another runs folder: the same
     rows (about a minute: each job is a fresh interpreter)."""
-    pytest.importorskip("submitit", reason="the cluster extra is not installed")
     sub = harness("run", *RESTRICT, "--runs", str(tmp_path / "a"), "--launcher",
                   "submitit-local", "--workers", "2")
     assert sub.exit_code == 0, sub.output
@@ -90,11 +93,11 @@ def test_slurm_without_submitit_names_the_extra(tmp_path, monkeypatch):
     assert "pip install -e '.[cluster]'" in res.output and "Traceback" not in res.output
 
 
+@needs_submitit
 def test_local_executor_jobs_get_their_own_gpus(tmp_path):
     """With several GPUs visible (a fake list here), each job of submitit's local executor gets
     its own group, round-robin; one GPU or UUIDs: submitit's default. The executor takes them
     per job (nothing is submitted here)."""
-    pytest.importorskip("submitit", reason="the cluster extra is not installed")
     from harness.cluster import ClusterOptions, executor, job_gpus
 
     four = ["0", "1", "2", "3"]
