@@ -87,3 +87,18 @@ def note_signal(signum: int) -> None:
 def last_signal() -> int:
     """The signal behind the last interruption (SIGINT unless SIGTERM raised it)."""
     return int(_last_signal)
+
+
+def stop_with_parent(parent: int | None = None) -> None:
+    """Get SIGTERM when the parent process dies (Linux ``PR_SET_PDEATHSIG``; elsewhere nothing),
+    so that a worker never outlives a killed command. ``parent``: the pid the caller saw as its
+    parent (default: the current one); if it is already gone, SIGTERM now."""
+    parent = os.getppid() if parent is None else parent
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+    if os.getppid() != parent:  # it died before the call
+        os.kill(os.getpid(), signal.SIGTERM)

@@ -463,6 +463,20 @@ def bench_train_cmd(env: EnvOpt = "pusht", preset: PresetOpt = DEFAULT_PRESET,
     bench_train(_config(env, preset, set_), steps=steps, threads=threads, runs=_runs(runs))
 
 
+def _torch_device(device: str, no_cuda: str):
+    """``--device`` as a torch device; a UsageError for a bad name, or ``no_cuda`` for a CUDA
+    device on a machine without one."""
+    import torch
+
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, ValueError):
+        raise UsageError(f"unknown --device {device!r}; e.g. cpu, cuda or cuda:1") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise UsageError(no_cuda)
+    return dev
+
+
 @bench_app.command("plan")
 @guarded
 def bench_plan_cmd(
@@ -488,14 +502,7 @@ def bench_plan_cmd(
         raise UsageError("--batch and --repeats must be >= 1")
     if threads < 0:
         raise UsageError(f"--threads must be >= 0, got {threads}")
-    import torch
-
-    try:
-        dev = torch.device(device)
-    except (RuntimeError, ValueError):
-        raise UsageError(f"unknown --device {device!r}; e.g. cpu or cuda") from None
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise UsageError(f"--device {device}: no CUDA device on this machine")
+    _torch_device(device, f"--device {device}: no CUDA device on this machine")
     bench_plan(_config(env, preset, set_), episodes_batch=batch, repeats=repeats,
                runs=_runs(runs) if runs is not None else None, device=device, threads=threads)
 
@@ -520,8 +527,6 @@ def bench_gpu_cmd(
 ):
     """Training images/s, peak GPU memory and evaluation episodes/s of the paper preset on one
     GPU (the first command to run on a GPU machine)."""
-    import torch
-
     from harness.bench_gpu import bench_gpu
 
     if method not in ("rwm", "lewm", "oracle"):
@@ -530,13 +535,9 @@ def bench_gpu_cmd(
     _positive(steps=steps, data_episodes=data_episodes)
     if episodes < 0:
         raise UsageError(f"--episodes must be >= 0, got {episodes}")
-    try:
-        dev = torch.device(device)
-    except (RuntimeError, ValueError):
-        raise UsageError(f"unknown --device {device!r}; e.g. cuda, cuda:1 or cpu") from None
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise UsageError("no CUDA GPU on this machine: bench gpu measures a GPU (--device cpu "
-                         "--preset smoke runs the same measurement here at a tiny size)")
+    dev = _torch_device(device, "no CUDA GPU on this machine: bench gpu measures a GPU "
+                        "(--device cpu --preset smoke runs the same measurement here at a tiny "
+                        "size)")
     if dev.type not in ("cuda", "cpu"):
         raise UsageError(f"--device {device}: bench gpu runs on cuda or cpu")
     acc = "cpu" if dev.type == "cpu" else "gpu"

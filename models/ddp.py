@@ -10,24 +10,8 @@ exits with 130 or 143 then, the others with 0 (Lightning stops rank 0 when anoth
 from __future__ import annotations
 
 import os
-import signal
 import sys
 from pathlib import Path
-
-
-def _stop_with_parent() -> None:
-    """SIGTERM when the parent dies (Linux ``PR_SET_PDEATHSIG``): rank 0 when the stage that
-    launched it is killed outright, the other ranks when rank 0 is, so that no rank outlives
-    the training (and its artifact lock) waiting on a collective."""
-    parent = os.getppid()
-    try:
-        import ctypes
-
-        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass
-    if os.getppid() != parent:  # it died before the call
-        os.kill(os.getpid(), signal.SIGTERM)
 
 
 def main(path: str) -> int:
@@ -35,14 +19,16 @@ def main(path: str) -> int:
     from envs.config import parse
     from envs.dataset import TrajectoryDataset
     from envs.files import read_json
-    from envs.procs import interrupt_on_sigterm, last_signal
+    from envs.procs import interrupt_on_sigterm, last_signal, stop_with_parent
     from models.config import ModelConfig, TrainConfig
     from models.methods import load
     from models.methods import method as method_spec
     from models.train import _rank, train
 
     interrupt_on_sigterm()  # until training installs its stop-at-step-end handlers
-    _stop_with_parent()
+    # rank 0 dies with the stage that launched it, the other ranks with rank 0: no rank outlives
+    # the training (and its artifact lock) waiting on a collective
+    stop_with_parent()
     a = read_json(Path(path))
     spec = method_spec(a["method"])
     section = parse(load(a["section_class"]), a[spec.section], spec.section)

@@ -48,6 +48,7 @@ from multiprocessing import connection, get_context
 from pathlib import Path
 from typing import Any
 
+from envs.procs import stop_with_parent
 from harness.config import DEFAULT_PRESET, apply_overrides, make_config
 from sweeps.studies import Study, StudyError, get_study
 
@@ -445,19 +446,6 @@ def _on_stop_signal(signum, _frame):
         os._exit(128 + signum)
 
 
-def _stop_with_parent(parent: int) -> None:
-    """Get SIGTERM when the parent dies (Linux ``PR_SET_PDEATHSIG``), so that workers never
-    outlive a killed ``harness sweep``."""
-    try:
-        import ctypes
-
-        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass
-    if os.getppid() != parent:  # it died before the call
-        os.kill(os.getpid(), signal.SIGTERM)
-
-
 def _log_to(path: Path, index: int) -> None:
     """This process's stdout and stderr to ``path`` (appended): the parent's terminal shows the
     sweep's progress, each worker's stage bars and tracebacks go to its log."""
@@ -480,7 +468,7 @@ def _worker_main(task: WorkerTask) -> None:
     for s in (signal.SIGTERM, signal.SIGINT):
         signal.signal(s, _on_stop_signal)
     try:
-        _stop_with_parent(task.parent)
+        stop_with_parent(task.parent)
         if getattr(task.objective, "uses_torch", False):
             from harness.logs import quiet_libraries
             from sweeps.objective import set_single_thread
