@@ -81,6 +81,14 @@ def check(opts: ClusterOptions) -> None:
     if opts.launcher not in LAUNCHERS[1:]:
         raise ValueError(f"unknown --launcher {opts.launcher!r}; choose from "
                          f"{', '.join(LAUNCHERS)}")
+    # the options first (bad input is bad on every machine), then what this machine lacks
+    for name in ("gpus_per_job", "cpus_per_job", "max_jobs"):
+        v = getattr(opts, name)
+        if v is not None and v < (0 if name == "gpus_per_job" else 1):
+            raise ValueError(f"--{name.replace('_', '-')} must be >= "
+                             f"{0 if name == 'gpus_per_job' else 1}, got {v}")
+    if opts.timeout_min < 1:
+        raise ValueError(f"--timeout-min must be >= 1, got {opts.timeout_min}")
     try:
         _submitit()
     except ImportError as e:
@@ -89,13 +97,6 @@ def check(opts: ClusterOptions) -> None:
     if opts.launcher == "slurm" and shutil.which("sbatch") is None:
         raise ValueError("--launcher slurm: no sbatch command on this machine; run it on a "
                          "Slurm login node (or use --launcher submitit-local to try it here)")
-    for name in ("gpus_per_job", "cpus_per_job", "max_jobs"):
-        v = getattr(opts, name)
-        if v is not None and v < (0 if name == "gpus_per_job" else 1):
-            raise ValueError(f"--{name.replace('_', '-')} must be >= "
-                             f"{0 if name == 'gpus_per_job' else 1}, got {v}")
-    if opts.timeout_min < 1:
-        raise ValueError(f"--timeout-min must be >= 1, got {opts.timeout_min}")
 
 
 def stage_job(kind: str, cfg_dict: dict, method: str, seed: int, runs: str,
