@@ -14,7 +14,7 @@ from typer.testing import CliRunner
 from harness.cli import app
 
 RESTRICT = ("table1", "--preset", "smoke", "--env", "tworoom", "--method", "rwm")
-VOLATILE = ["wall_s", "date", "git_commit"]
+VOLATILE = ["wall_s", "plan_s", "date", "git_commit"]
 needs_submitit = pytest.mark.skipif(find_spec("submitit") is None,
                                     reason="the cluster extra (submitit) is not installed")
 

@@ -27,7 +27,7 @@ from typer.testing import CliRunner
 from harness.cli import app
 
 SMOKE = ("--preset", "smoke")
-VOLATILE = ("wall_s", "date", "git_commit")
+VOLATILE = ("wall_s", "plan_s", "date", "git_commit")
 """Result columns that differ between two runs of the same thing (timing, time of day; the
 commit, when one lands between the two runs)."""
 
