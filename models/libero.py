@@ -26,7 +26,6 @@ replan.
 from __future__ import annotations
 
 import json
-import math
 import os
 import sys
 import time
@@ -42,6 +41,7 @@ from torch import nn
 from envs.config import Section, parse
 from models.config import TrainConfig
 from models.encoders import CNNEncoder, LatentNorm, ViTEncoder
+from models.lit import adamw_warmup_cosine
 from models.methods import LIBERO_METHODS  # noqa: E402
 from models.rwm import idm_windows, rwm_losses
 
@@ -154,18 +154,7 @@ class LiberoBase(L.LightningModule):
         return a * self.action_std + self.action_mean
 
     def configure_optimizers(self):
-        opt = torch.optim.AdamW(self.parameters(), lr=self.tcfg.lr,
-                                weight_decay=self.tcfg.weight_decay)
-        total = max(1, self.total_steps)
-        warm = max(1, int(total * self.tcfg.warmup_frac))
-
-        def lr_at(step: int) -> float:
-            if step < warm:
-                return (step + 1) / warm
-            return 0.5 * (1 + math.cos(math.pi * min(1.0, (step - warm) / max(1, total - warm))))
-
-        sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_at)
-        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
+        return adamw_warmup_cosine(self.parameters(), self.tcfg, self.total_steps)
 
     def losses(self, batch) -> dict[str, torch.Tensor]:
         raise NotImplementedError

@@ -14,6 +14,23 @@ from models.encoders import Encoder
 from models.rwm import IDM, rwm_losses
 
 
+def adamw_warmup_cosine(params, tcfg, total_steps: int) -> dict:
+    """Lightning's optimizer config of every training here: AdamW (``train.lr``,
+    ``train.weight_decay``), a linear warmup over ``train.warmup_frac`` of the steps, then a
+    cosine decay to 0, stepped every optimiser step."""
+    opt = torch.optim.AdamW(params, lr=tcfg.lr, weight_decay=tcfg.weight_decay)
+    total = max(1, total_steps)
+    warm = max(1, int(total * tcfg.warmup_frac))
+
+    def lr_at(step: int) -> float:
+        if step < warm:
+            return (step + 1) / warm
+        progress = min(1.0, (step - warm) / max(1, total - warm))
+        return 0.5 * (1 + math.cos(math.pi * progress))
+
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_at)
+    return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
+
 class R2:
     """Streaming R^2 = 1 - SSE/SST over all elements, per-dimension SST (targets standardised)."""
 
@@ -130,19 +147,7 @@ class WorldModelModule(L.LightningModule):
         return self.encoder(frames)
 
     def configure_optimizers(self):
-        opt = torch.optim.AdamW(self.parameters(), lr=self.tcfg.lr,
-                                weight_decay=self.tcfg.weight_decay)
-        total = max(1, self.total_steps)
-        warm = max(1, int(total * self.tcfg.warmup_frac))
-
-        def lr_at(step: int) -> float:
-            if step < warm:
-                return (step + 1) / warm
-            progress = min(1.0, (step - warm) / max(1, total - warm))
-            return 0.5 * (1 + math.cos(math.pi * progress))
-
-        sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_at)
-        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
+        return adamw_warmup_cosine(self.parameters(), self.tcfg, self.total_steps)
 
     def _check_finite(self, loss: torch.Tensor):
         if not torch.isfinite(loss):
