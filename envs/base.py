@@ -62,6 +62,10 @@ class GoalEnv(gym.Env):
         self.render_mode = render_mode
         self._goal_state: Array | None = None
         self._goal_image = np.zeros((self.resolution, self.resolution, 3), np.uint8)
+        self.draw = True
+        """Render the observation and goal images (``reset``, ``step``, ``set_goal``). False: no
+        image is drawn and those images are blank (render-free collection, and evaluation of
+        methods that read the probe state); ``render()`` itself always draws."""
         si = self.spec_info
         img = gym.spaces.Box(0, 255, (self.resolution, self.resolution, 3), np.uint8)
         self.observation_space = gym.spaces.Dict(
@@ -113,7 +117,7 @@ class GoalEnv(gym.Env):
         """Make ``goal_state`` the goal and return its image (the current state is restored)."""
         current = self.get_state()
         self.set_state(np.asarray(goal_state, np.float64))
-        self._goal_image = self.render().copy()
+        self._goal_image = self.render().copy() if self.draw else self._blank()
         self._goal_probe = self.probe_state().copy()
         self._goal_state = np.asarray(goal_state, np.float64).copy()
         self.set_state(current)
@@ -144,9 +148,12 @@ class GoalEnv(gym.Env):
     def goal_image(self) -> Array:
         return self._goal_image
 
+    def _blank(self) -> Array:
+        return np.zeros((self.resolution, self.resolution, 3), np.uint8)
+
     def _obs(self) -> dict[str, Array]:
         return {
-            "pixels": self.render(),
+            "pixels": self.render() if self.draw else self._blank(),
             "proprio": self.proprio().astype(np.float32),
             "goal": self._goal_image.copy(),
         }

@@ -32,11 +32,13 @@ def _episode_rng(seed: int, episode: int) -> tuple[int, np.random.Generator]:
 
 
 def collect_episode(env, policy, seed: int, episode: int, steps: int,
-                    render_every: int = 1) -> dict[str, np.ndarray]:
+                    render_every: int = 1, render: bool = True) -> dict[str, np.ndarray]:
     """Roll out one episode of ``steps`` env steps; returns its ``steps + 1`` rows.
 
     Only rows whose step is a multiple of ``render_every`` get an image (the others hold a zero
-    frame that nothing reads); the simulation is the same whatever ``render_every``."""
+    frame that nothing reads); the simulation is the same whatever ``render_every``. Without
+    ``render`` no image is drawn at all (not even the goal's) and the rows have no ``pixels``."""
+    env.draw = render
     env_seed, rng = _episode_rng(seed, episode)
     obs, info = env.reset(seed=env_seed)
     policy.reset(env, rng)
@@ -47,15 +49,16 @@ def collect_episode(env, policy, seed: int, episode: int, steps: int,
         action = policy(env, rng) if t < steps else env.noop_action()
         action = np.clip(np.asarray(action, np.float32), env.action_space.low,
                          env.action_space.high)
-        cols["pixels"].append(obs["pixels"] if t == 0 else
-                              env.render() if t % render_every == 0 else blank)
+        if render:
+            cols["pixels"].append(obs["pixels"] if t == 0 else
+                                  env.render() if t % render_every == 0 else blank)
         cols["proprio"].append(env.proprio().astype(np.float32))
         cols["state"].append(env.get_state().copy())
         cols["probe_state"].append(env.probe_state().copy())
         cols["action"].append(action)
         if t < steps:
             env.advance(action)
-    out = {k: np.stack(v) for k, v in cols.items()}
+    out = {k: np.stack(v) for k, v in cols.items() if v}
     out["episode"] = np.full(steps + 1, episode, np.int32)
     out["step"] = np.arange(steps + 1, dtype=np.int32)
     return out
@@ -63,14 +66,16 @@ def collect_episode(env, policy, seed: int, episode: int, steps: int,
 
 def _collect_shard(args: tuple) -> dict:
     """Worker: collect the episodes of one shard and write it. Runs in a fresh process."""
-    env_name, resolution, seed, steps, episodes, path, policy_name, pkw, render_every, ekw = args
+    (env_name, resolution, seed, steps, episodes, path, policy_name, pkw, render_every, ekw,
+     render) = args
     os.environ.setdefault("MUJOCO_GL", "egl")
     from envs import make_env, make_policy
 
     with task():
         env = make_env(env_name, resolution=resolution, **ekw)
         policy = make_policy(env_name, policy_name, **pkw)
-        parts = [collect_episode(env, policy, seed, e, steps, render_every) for e in episodes]
+        parts = [collect_episode(env, policy, seed, e, steps, render_every, render)
+                 for e in episodes]
         env.close()
         rows = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
         entry = write_shard(episode_table(rows), Path(path))
@@ -118,7 +123,7 @@ def collect(env_name: str, data: DataConfig, out: str | Path, *,
             entries[k] = entry
             continue
         jobs.append((k, (env_name, resolution, seed, episode_steps, eps, str(path), data.policy,
-                         pkw, data.render_every, ekw)))
+                         pkw, data.render_every, ekw, data.render)))
     done = len(entries)
     if progress:
         progress(done, len(groups))
@@ -156,6 +161,7 @@ def collect(env_name: str, data: DataConfig, out: str | Path, *,
         "env_id": ENVS[env_name],
         "resolution": resolution,
         "render_every": int(data.render_every),
+        "frames": bool(data.render),
         "env_kwargs": ekw,
         "policy": make_policy(env_name, data.policy, **pkw).name,
         "policy_kwargs": pkw,

@@ -100,6 +100,9 @@ class DataConfig(Section):
     fill in the env's default, ``envs.DEFAULT_POLICY``)."""
     policy_scale: float = Field(0.5, gt=0)
     """PushT ``weak`` policy only: its action scale (0.5 moves the block ~34 px per 25 steps)."""
+    render: bool = True
+    """Store images. ``false``: a render-free dataset for state encoders (``model.encoder=mlp``
+    and the state oracles): physics only, no image is drawn, the shards hold no frames."""
     render_every: int = Field(1, ge=1)
     """Render an image only every this many env steps (a divisor of ``model.frame_skip``: the
     frames training reads); the simulation is unchanged. Cube's arm renders at ~17 frames/s on

@@ -12,14 +12,24 @@ state), ``probe_state`` (float32 x Q). An episode of T env steps stores T + 1 ro
 the observation o_i and the action a_i taken from it; the last row's action is zeros and is never
 used (``last`` marks it).
 
+A dataset collected for a state encoder (``data.render=false``) has no ``pixels`` column and
+its manifest says ``"frames": false``; reading its frames is an error naming the option.
+
 The reader memory-maps the shards: pixel arrays are zero-copy views of the mapped files, the small
-columns are concatenated in memory. Opening checks the manifest (schema, env, shard sizes, row
-counts and sha256) so a truncated or mismatched dataset is an error, never silently used.
+columns are concatenated in memory (``state`` and ``proprio``, the widest, only when first read:
+training reads neither). Opening checks the manifest (schema, env, shard sizes, row counts and
+sha256) so a truncated or mismatched dataset is an error, never silently used.
+
+A dataset pickles as its folder (``__reduce__``): a DataLoader worker or a stage process that
+receives one opens the same files again and maps them, so the frames are shared through the page
+cache and a worker's memory does not grow with the dataset (a spawned worker would otherwise
+unpickle every mapped view as a private copy).
 """
 
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
 import json
 from pathlib import Path
@@ -46,13 +56,16 @@ def sha256_file(path: Path, chunk: int = 1 << 22) -> str:
 
 
 def episode_table(rows: dict[str, np.ndarray]) -> pa.Table:
-    """Build the Arrow table of one or more episodes from numpy columns."""
-    pixels = np.ascontiguousarray(rows["pixels"], dtype=np.uint8)  # (N, H, W, 3)
-    n = pixels.shape[0]
-    width = int(np.prod(pixels.shape[1:]))
-    pix = pa.FixedSizeBinaryArray.from_buffers(
-        pa.binary(width), n, [None, pa.py_buffer(pixels.tobytes())]
-    )
+    """Build the Arrow table of one or more episodes from numpy columns (without ``pixels``
+    when ``rows`` has none: a render-free dataset)."""
+    cols = {}
+    if "pixels" in rows:
+        pixels = np.ascontiguousarray(rows["pixels"], dtype=np.uint8)  # (N, H, W, 3)
+        n = pixels.shape[0]
+        width = int(np.prod(pixels.shape[1:]))
+        cols["pixels"] = pa.FixedSizeBinaryArray.from_buffers(
+            pa.binary(width), n, [None, pa.py_buffer(pixels.tobytes())]
+        )
 
     def fsl(a: np.ndarray, typ) -> pa.Array:
         a = np.ascontiguousarray(a)
@@ -62,7 +75,7 @@ def episode_table(rows: dict[str, np.ndarray]) -> pa.Table:
         {
             "episode": pa.array(rows["episode"].astype(np.int32)),
             "step": pa.array(rows["step"].astype(np.int32)),
-            "pixels": pix,
+            **cols,
             "action": fsl(rows["action"].astype(np.float32), pa.float32()),
             "proprio": fsl(rows["proprio"].astype(np.float32), pa.float32()),
             "state": fsl(rows["state"].astype(np.float64), pa.float64()),
@@ -105,6 +118,20 @@ def _stamp(path: Path) -> tuple[int, int, int]:
     return st.st_size, st.st_mtime_ns, st.st_ctime_ns
 
 
+def _column(table: pa.Table, name: str) -> np.ndarray:
+    """A numeric column of a shard as numpy ((rows,) or (rows, width)), zero-copy where Arrow
+    allows it."""
+    col = table.column(name).combine_chunks()
+    if isinstance(col.type, pa.FixedSizeListType):
+        vals = col.flatten().to_numpy(zero_copy_only=False)
+        return vals.reshape(-1, col.type.list_size)
+    return col.to_numpy()
+
+
+def _reopen(root: str, env_id: str | None) -> TrajectoryDataset:
+    return TrajectoryDataset(root, env_id=env_id, verify=False)
+
+
 class TrajectoryDataset:
     """A memory-mapped dataset folder. ``len(ds)`` is the number of rows (env steps)."""
 
@@ -134,10 +161,13 @@ class TrajectoryDataset:
             )
         if env_id is not None and m.get("env_id") != env_id:
             raise DatasetError(f"{self.root}: dataset is for {m.get('env_id')}, not {env_id}")
+        self._env_id_arg, self._verify_arg = env_id, verify
+        self.has_frames = bool(m.get("frames", True))
+        """Whether the shards hold images (False: collected with ``data.render=false``)."""
         self._pixels: list[np.ndarray] = []
-        small: dict[str, list[np.ndarray]] = {k: [] for k in
-                                              ("episode", "step", "action", "proprio", "state",
-                                               "probe_state")}
+        self._tables: list[pa.Table] = []
+        small: dict[str, list[np.ndarray]] = {k: [] for k in ("episode", "step", "action",
+                                                              "probe_state")}
         res = int(m["resolution"])
         verified = read_json(self.root / VERIFIED, {}) if verify else {}
         verified = verified if isinstance(verified, dict) else {}
@@ -167,38 +197,33 @@ class TrajectoryDataset:
                 if table.num_rows != entry["rows"]:
                     raise DatasetError(f"{path}: {table.num_rows} rows != {entry['rows']}; "
                                        f"{again}")
-                col = table.column("pixels")
-                pix = col.chunk(0) if col.num_chunks == 1 else col.combine_chunks()
-                buf = pix.buffers()[1]
-                arr = np.frombuffer(buf, dtype=np.uint8, count=table.num_rows * res * res * 3,
-                                    offset=pix.offset * res * res * 3)
-                arr.flags.writeable = False
-                self._pixels.append(arr.reshape(table.num_rows, res, res, 3))  # zero-copy view
+                if self.has_frames:
+                    col = table.column("pixels")
+                    pix = col.chunk(0) if col.num_chunks == 1 else col.combine_chunks()
+                    buf = pix.buffers()[1]
+                    arr = np.frombuffer(buf, dtype=np.uint8,
+                                        count=table.num_rows * res * res * 3,
+                                        offset=pix.offset * res * res * 3)
+                    arr.flags.writeable = False
+                    self._pixels.append(arr.reshape(table.num_rows, res, res, 3))  # zero-copy
                 for k in small:
-                    col = table.column(k).combine_chunks()
-                    if isinstance(col.type, pa.FixedSizeListType):
-                        width = col.type.list_size
-                        vals = col.flatten().to_numpy(zero_copy_only=False)
-                        small[k].append(vals.reshape(-1, width))
-                    else:
-                        small[k].append(col.to_numpy())
+                    small[k].append(_column(table, k))
+                self._tables.append(table)
             except (pa.ArrowException, KeyError, ValueError, OSError) as e:
                 raise DatasetError(f"{path}: not a valid shard ({type(e).__name__}: {e}); "
                                    f"{again}") from None
         if newly:  # remembered for the next open (best effort: the folder may be read-only)
             with contextlib.suppress(OSError, DiskFull):
                 write_json(self.root / VERIFIED, verified)
-        if not self._pixels:
+        if not self._tables:
             raise DatasetError(f"{self.root}: no shards")
         self.episode = np.concatenate(small["episode"]).astype(np.int64)
         self.step = np.concatenate(small["step"]).astype(np.int64)
         self.action = np.concatenate(small["action"]).astype(np.float32)
-        self.proprio = np.concatenate(small["proprio"]).astype(np.float32)
-        self.state = np.concatenate(small["state"]).astype(np.float64)
         self.probe_state = np.concatenate(small["probe_state"]).astype(np.float32)
         if len(self.episode) != m["rows"]:
             raise DatasetError(f"{self.root}: {len(self.episode)} rows != {m['rows']}; {again}")
-        sizes = [p.shape[0] for p in self._pixels]
+        sizes = [t.num_rows for t in self._tables]
         self._offsets = np.concatenate([[0], np.cumsum(sizes)])
         # Episode bounds: first and last row of each row's episode.
         change = np.flatnonzero(np.diff(self.episode)) + 1
@@ -211,6 +236,21 @@ class TrajectoryDataset:
         self.render_every = int(m.get("render_every", 1))
         """Rows whose step is a multiple of this have an image (``data.render_every``)."""
         self.rendered = self.step % self.render_every == 0
+
+    def __reduce__(self):
+        """Pickled as its folder: the receiving process maps the same shards again (already
+        verified here), so no frame is copied into it."""
+        return (_reopen, (str(self.root), self._env_id_arg))
+
+    @functools.cached_property
+    def state(self) -> np.ndarray:
+        """(N, S) float64 full simulator states (read from the maps on first use)."""
+        return np.concatenate([_column(t, "state") for t in self._tables]).astype(np.float64)
+
+    @functools.cached_property
+    def proprio(self) -> np.ndarray:
+        """(N, P) float32 proprioception (read from the maps on first use)."""
+        return np.concatenate([_column(t, "proprio") for t in self._tables]).astype(np.float32)
 
     # --- facts --------------------------------------------------------------------------------
     def __len__(self) -> int:
@@ -249,6 +289,10 @@ class TrajectoryDataset:
     # --- access -------------------------------------------------------------------------------
     def pixels(self, rows: np.ndarray) -> np.ndarray:
         """Images of the given rows, uint8 (N, H, W, 3); reads only those rows from the maps."""
+        if not self.has_frames:
+            raise DatasetError(f"{self.root}: this dataset stores no frames (collected with "
+                               "data.render=false, for state encoders); a pixel encoder needs "
+                               "a dataset collected with data.render=true")
         rows = np.asarray(rows, dtype=np.int64)
         flat = rows.reshape(-1)
         shard = np.searchsorted(self._offsets, flat, side="right") - 1

@@ -35,7 +35,7 @@ __all__ = ["ConfigError", "Config", "EvalConfig", "PRESETS", "DEFAULT_PRESET", "
            "make_config", "apply_overrides", "check_cell", "field_info", "from_dict", "to_dict",
            "stable_hash", "describe"]
 
-Preset = Literal["smoke", "quick", "paper"]
+Preset = Literal["smoke", "quick", "paper", "state", "state_smoke"]
 PRESETS: tuple[str, ...] = typing.get_args(Preset)
 DEFAULT_PRESET = "quick"
 """``harness run table1`` with no ``--preset`` uses this one (meaningful on 2 CPU cores)."""
@@ -163,6 +163,8 @@ def _preset_sections(preset: str, env: str) -> dict[str, dict[str, Any]]:
             # 30-150 optimiser steps and underfits (Cube state R^2 0.13 after 1 epoch).
             "probe": dict(epochs=10),
         }
+    if preset in ("state", "state_smoke"):
+        return _state_sections(preset, env)
     if preset == "paper":
         return {
             "data": dict(episodes=2000, resolution=224, workers=8),
@@ -177,6 +179,40 @@ def _preset_sections(preset: str, env: str) -> dict[str, dict[str, Any]]:
                          num_envs=20),
         }
     raise ConfigError(f"unknown preset {preset!r}; choose from {', '.join(PRESETS)}")
+
+
+STATE_EPISODES: dict[str, int] = {"pusht": 5000, "tworoom": 10000, "cube": 2000,
+                                  "reacher": 10000}
+"""The state preset's episodes per env: the anchors' 10,000 where the env's physics collects
+them in minutes on 2 cores (TwoRoom, Reacher); PushT's physics and expert (about 600 env
+steps/s per process) and Cube's (about 150) allow 5,000 and 2,000 within the hour."""
+
+
+def _state_sections(preset: str, env: str) -> dict[str, dict[str, Any]]:
+    """The state track: every method reads the probe state through an MLP encoder, on
+    render-free data at (or near) the anchors' scale. ``state_smoke`` is its tiny version for
+    tests."""
+    smoke = preset == "state_smoke"
+    data = dict(episodes=STATE_EPISODES[env], episode_steps=100 if env == "tworoom" else 200,
+                render=False, workers=2, episodes_per_shard=100)
+    train = dict(max_steps=10000, batch_size=128, val_every=1000, val_batches=20,
+                 num_workers=0, precision="32-true", lr=5e-4 if env != "reacher" else 3e-4)
+    ev = dict(episodes=100, eval_seeds=(0, 1, 42), train_seeds=PAPER_TRAIN_SEEDS, num_envs=20)
+    model = dict(encoder="mlp", latent_dim=32, mlp_hidden=256, mlp_layers=2)
+    out = {"data": data, "model": model, "train": train, "eval": ev, "probe": dict(epochs=3)}
+    if smoke:
+        data.update(episodes=6, episode_steps=60, workers=1, episodes_per_shard=3)
+        model.update(latent_dim=8, mlp_hidden=32)
+        train.update(max_steps=12, batch_size=16, val_every=6, val_batches=2, lr=1e-3,
+                     warmup_frac=0.1)
+        ev.update(episodes=4, eval_seeds=(0,), train_seeds=(0,), num_envs=2, strips=1)
+        out.update(rwm=dict(idm_hidden=32, segment=3),
+                   lewm=dict(segment=3, pred_layers=1, pred_heads=2, pred_dim_head=8,
+                             pred_mlp=32, proj_hidden=32, sigreg_dirs=64),
+                   gcidm=dict(gcidm_hidden=32),
+                   plan=dict(cem_samples=16, cem_iters=2, cem_topk=4),
+                   probe=dict(hidden=16, batch_size=64))
+    return out
 
 
 def make_config(preset: str = DEFAULT_PRESET, env: str = "pusht") -> Config:
@@ -253,7 +289,13 @@ def check_cell(cfg: Config, method: str, final: str) -> None:
     d = cfg.data
     fs = cfg.model.frame_skip
     if method in METHODS and final in ("train", "eval", "probe"):
+        from models.methods import reads_frames
+
         spec = METHODS[method]
+        if not d.render and reads_frames(method, cfg.model):
+            raise ConfigError(f"{method} with model.encoder={cfg.model.encoder} reads frames, "
+                              "but data.render=false collects none; set model.encoder=mlp "
+                              "(the state encoder) or data.render=true")
         seg = getattr(cfg, spec.section).segment
         field = "gcidm.gcidm_max_horizon" if spec.section == "gcidm" else f"{spec.section}.segment"
         check_logger(cfg.train.logger)  # an optional logger's package is installed

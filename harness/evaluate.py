@@ -56,6 +56,9 @@ def run_episodes(env_name: str, planner, starts: np.ndarray, goals: np.ndarray, 
     from envs import make_env
 
     fs, k = planner.frame_skip, planner.history
+    # a planner that reads probe states (or nothing) gets no frames: none is drawn, except for
+    # the episodes kept for the strip
+    draws = getattr(planner, "source", "pixels") == "pixels"
     envs = [make_env(env_name, resolution=resolution, **(env_kwargs or {}))
             for _ in range(min(num_envs, len(starts)))]
     a_low, a_high = envs[0].action_space.low, envs[0].action_space.high
@@ -68,11 +71,18 @@ def run_episodes(env_name: str, planner, starts: np.ndarray, goals: np.ndarray, 
         n = len(idx)
         episode_ids = new_episode_ids(n)
         goal_imgs = []
-        for env, i in zip(envs, idx):
+        drawn = [draws or len(results) + j < keep_frames for j in range(n)]  # per slot
+        blank = np.zeros((resolution, resolution, 3), np.uint8)
+
+        def image(j: int, drawn=drawn, blank=blank) -> np.ndarray:
+            return envs[j].render().copy() if drawn[j] else blank
+
+        for j, (env, i) in enumerate(zip(envs, idx)):
+            env.draw = drawn[j]
             env.reset(options={"state": starts[i], "goal_state": goals[i]})
             goal_imgs.append(env.goal_image.copy())
         goal_imgs = np.stack(goal_imgs)
-        frames = [{0: env.render().copy()} for env in envs[:n]]  # env step -> frame
+        frames = [{0: image(j)} for j in range(n)]  # env step -> frame
         probes = [{0: env.probe_state().copy()} for env in envs[:n]]  # env step -> probe state
         goal_probes = np.stack([env.goal_probe for env in envs[:n]])  # (n, P)
         success = np.zeros(n, bool)
@@ -82,7 +92,7 @@ def run_episodes(env_name: str, planner, starts: np.ndarray, goals: np.ndarray, 
             act = np.flatnonzero(~success)
             for j in act:
                 if t not in frames[j]:
-                    frames[j][t] = envs[j].render().copy()
+                    frames[j][t] = image(j)
                     probes[j][t] = envs[j].probe_state().copy()
             hist_t = [max(0, t - (k - 1 - m) * fs) for m in range(k - 1)]  # oldest first
             # the newest stored frame at or before each history step (step 0 is always stored)
@@ -127,7 +137,7 @@ def run_episodes(env_name: str, planner, starts: np.ndarray, goals: np.ndarray, 
                 if ts % fs == 0 and ts < budget:
                     for j in act:
                         if not success[j]:
-                            frames[j][ts] = envs[j].render().copy()
+                            frames[j][ts] = image(j)
                             probes[j][ts] = envs[j].probe_state().copy()
             t += steps
         wall = (time.perf_counter() - t0) / n

@@ -35,8 +35,8 @@ from pathlib import Path
 from harness.config import Config, stable_hash, to_dict
 
 DEFAULT_RUNS = "runs"
-TRAIN_RUNTIME = ("num_workers", "threads", "val_every", "accelerator", "strategy", "logger",
-                 "devices")
+TRAIN_RUNTIME = ("num_workers", "threads", "val_every", "val_batches", "accelerator", "strategy",
+                 "logger", "devices")
 """``train`` fields left out of model keys as they are: those that do not change the trained
 weights (where the logs go, the strategy, which device type runs it, as an ``auto`` accelerator
 already did) and ``devices``, which is added when it is not 1 (several data-parallel processes
@@ -90,6 +90,8 @@ def data_key(cfg: Config) -> dict:
 
     d = to_dict(cfg.data)
     d.pop("workers")
+    if d.get("render", True):  # datasets with frames keep the keys they had before the option
+        d.pop("render", None)
     read = set(POLICY_FIELDS.get((cfg.env, cfg.data.policy), {}).values())
     for fields in POLICY_FIELDS.values():
         for f in set(fields.values()) - read:
@@ -101,9 +103,10 @@ def model_key(cfg: Config, method: str, seed: int) -> dict:
     """The data key, the ``model`` fields the method reads, its own section, the ``train``
     fields that change the weights, the seed, and the key of the model it trains on."""
     from models.methods import method as spec_of
+    from models.methods import model_fields
 
     spec = spec_of(method)
-    model = {k: v for k, v in to_dict(cfg.model).items() if k not in spec.ignores}
+    model = model_fields(method, to_dict(cfg.model))
     train = {k: v for k, v in to_dict(cfg.train).items() if k not in TRAIN_RUNTIME}
     if cfg.train.devices != 1:  # data-parallel: devices x batch_size per step
         train["devices"] = cfg.train.devices

@@ -17,13 +17,21 @@ from envs.config import Section
 class ModelConfig(Section):
     """The encoder and the model-step grid, shared by every learned method."""
 
-    encoder: Literal["cnn", "vit_tiny"] = "cnn"
-    """Encoder architecture: ``cnn`` (GroupNorm CNN for 64 px) or ``vit_tiny`` (ViT-Tiny/14;
-    the resolution must be a multiple of 14)."""
+    encoder: Literal["cnn", "vit_tiny", "mlp"] = "cnn"
+    """Encoder architecture: ``cnn`` (GroupNorm CNN for 64 px), ``vit_tiny`` (ViT-Tiny/14; the
+    resolution must be a multiple of 14) or ``mlp`` (the state track: an MLP over the env's
+    probe state, angles as cos/sin, standardised on the training rows, as OGBench's and
+    TD-MPC2's state tasks; no frame is read, so ``data.render=false`` suffices)."""
     latent_dim: int = Field(32, ge=1)
     """Output dimension of the encoder (the latent z)."""
     cnn_width: int = Field(16, ge=4)
-    """Channels of the first CNN layer (doubling per layer, 4 layers: 16-32-64-128)."""
+    """Channels of the first CNN layer (doubling per layer, 4 layers: 16-32-64-128); ``cnn``
+    only."""
+    mlp_hidden: int = Field(256, ge=1)
+    """Hidden width of the state encoder; ``mlp`` only."""
+    mlp_layers: int = Field(2, ge=1)
+    """Hidden layers of the state encoder (SiLU), then a linear layer to the latent; ``mlp``
+    only."""
     latent_norm: Literal["batchnorm", "layernorm", "none"] = "batchnorm"
     """Normalisation of z: ``batchnorm`` (per-dimension standardisation, affine off; keeps
     L_consist from being satisfied by shrinking z and commutes with interpolation),
@@ -138,6 +146,11 @@ class TrainConfig(Section):
     ``eval.start_split=heldout`` can start episodes from data the model never saw."""
     val_every: int = Field(250, ge=1)
     """Validate (and checkpoint) every this many optimiser steps."""
+    val_batches: int = Field(20, ge=0)
+    """Validation during training reads a fixed, seeded subset of this many batches of the
+    validation split (0: all of it), so that its cost does not grow with the dataset; the final
+    validation after the last step, whose metrics ``summary.json`` reports, reads the whole
+    split. Validation only monitors: the model kept is the last step's, whatever it shows."""
     num_workers: int = Field(1, ge=0)
     """DataLoader worker processes."""
     threads: int = Field(0, ge=0)

@@ -1,9 +1,19 @@
 """The Lightning DataModule over the memory-mapped dataset.
 
 A sample is a segment of the frame-skip view (``envs.dataset.SegmentView``): uint8 frames
-(k-1 + L + 1, H, W, 3) and standardised action blocks (L, frame_skip * A). The split is
-sample-level 90/10 (the paper), seeded; action mean/std are fitted on the training split's rows
-and stored in the checkpoint (``action_mean``/``action_std`` buffers of the model).
+(k-1 + L + 1, H, W, 3), their probe states (k-1 + L + 1, P) and standardised action blocks
+(L, frame_skip * A). A model that reads no frames (a state encoder, the state oracles) gets no
+``frames`` and none is read from the dataset. The split is sample-level 90/10 (the paper),
+seeded; action mean/std are fitted on the training split's rows and stored in the checkpoint
+(``action_mean``/``action_std`` buffers of the model).
+
+Validation during training (every ``train.val_every`` steps) reads a fixed, seeded subset of
+``train.val_batches`` batches of the validation split, so that its cost does not grow with the
+dataset; :meth:`SegmentDataModule.full_validation` switches to the whole split for the final
+validation.
+
+Loader workers receive the dataset as its folder (``TrajectoryDataset.__reduce__``) and map the
+shards again, so their memory does not grow with the dataset or with ``train.num_workers``.
 """
 
 from __future__ import annotations
@@ -27,8 +37,9 @@ def action_stats(ds: TrajectoryDataset, rows: np.ndarray) -> tuple[np.ndarray, n
 class SegmentSet(Dataset):
     """Batched access: ``__getitems__`` returns a whole batch as one dict of tensors."""
 
-    def __init__(self, view: SegmentView, anchors: np.ndarray, mean: np.ndarray, std: np.ndarray):
-        self.view, self.anchors = view, anchors
+    def __init__(self, view: SegmentView, anchors: np.ndarray, mean: np.ndarray, std: np.ndarray,
+                 frames: bool = True):
+        self.view, self.anchors, self.frames = view, anchors, frames
         fs = view.fs
         self.mean, self.std = np.tile(mean, fs), np.tile(std, fs)  # per block element
 
@@ -38,14 +49,15 @@ class SegmentSet(Dataset):
     def batch(self, idx) -> dict[str, torch.Tensor]:
         anchors = self.anchors[np.asarray(idx)]
         rows = self.view.frame_rows(anchors)  # (B, F)
-        frames = self.view.ds.pixels(rows)  # (B, F, H, W, 3) uint8
         acts = (self.view.action_blocks(anchors) - self.mean) / self.std  # (B, L, fs*A)
-        return {
-            "frames": torch.from_numpy(frames),
+        out = {
             "actions": torch.from_numpy(acts.astype(np.float32)),
             "rows": torch.from_numpy(rows),
-            "probe": torch.from_numpy(self.view.ds.probe_state[rows]),  # (B, F, P) for oracles
+            "probe": torch.from_numpy(self.view.ds.probe_state[rows]),  # (B, F, P)
         }
+        if self.frames:
+            out["frames"] = torch.from_numpy(self.view.ds.pixels(rows))  # (B, F, H, W, 3) uint8
+        return out
 
     def __getitems__(self, idx):
         return self.batch(idx)
@@ -102,8 +114,15 @@ def _identity(batch):
 class SegmentDataModule(L.LightningDataModule):
     def __init__(self, ds: TrajectoryDataset, *, frame_skip: int, segment: int, history: int,
                  batch_size: int, val_frac: float = 0.1, seed: int = 0, num_workers: int = 0,
-                 heldout_frac: float = 0.0, rank: int = 0, world: int = 1):
+                 heldout_frac: float = 0.0, rank: int = 0, world: int = 1, frames: bool = True,
+                 val_batches: int = 0):
         super().__init__()
+        self.frames = frames
+        """Whether batches carry frames (False: the model reads probe states only)."""
+        if frames and not ds.has_frames:
+            raise ConfigError(f"dataset {ds.root} stores no frames (data.render=false); a "
+                              "pixel encoder needs frames: collect with data.render=true or "
+                              "use model.encoder=mlp")
         self.ds, self.bs, self.seed, self.num_workers = ds, batch_size, seed, num_workers
         self.rank, self.world = rank, world  # data-parallel training: this process's share
         self._start = (0, 0)
@@ -124,8 +143,17 @@ class SegmentDataModule(L.LightningDataModule):
         # fitted on the training split's rows only
         train_rows = np.unique(self.view.frame_rows(self.train_anchors)[:, history - 1:].ravel())
         self.mean, self.std = action_stats(ds, train_rows)
-        self.train_set = SegmentSet(self.view, self.train_anchors, self.mean, self.std)
-        self.val_set = SegmentSet(self.view, self.val_anchors, self.mean, self.std)
+        self.train_set = SegmentSet(self.view, self.train_anchors, self.mean, self.std, frames)
+        self.val_set = SegmentSet(self.view, self.val_anchors, self.mean, self.std, frames)
+        self.val_subset = self.val_set
+        """What validation during training reads: ``val_batches`` batches of the split drawn
+        once (seeded), or the whole split."""
+        if 0 < val_batches and val_batches * batch_size < len(self.val_anchors):
+            pick = np.random.default_rng([seed, 1]).choice(
+                len(self.val_anchors), val_batches * batch_size, replace=False)
+            self.val_subset = SegmentSet(self.view, self.val_anchors[np.sort(pick)], self.mean,
+                                         self.std, frames)
+        self._full_val = False
 
     @property
     def train_batches(self) -> int:
@@ -161,4 +189,14 @@ class SegmentDataModule(L.LightningDataModule):
         return self._loader(self.train_set, True, start)
 
     def val_dataloader(self):
-        return self._loader(self.val_set, False)
+        return self._loader(self.val_set if self._full_val else self.val_subset, False)
+
+    def full_validation(self) -> None:
+        """From now on validation reads the whole split (the final validation)."""
+        self._full_val = True
+
+    def train_probe_states(self) -> np.ndarray:
+        """The probe states of every frame the training split's samples read (a state
+        encoder's and the oracles' standardisation is fitted on them)."""
+        rows = np.unique(self.view.frame_rows(self.train_anchors).ravel())
+        return self.ds.probe_state[rows]

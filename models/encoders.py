@@ -1,12 +1,70 @@
-"""Image encoders by name: a CPU-sized GroupNorm CNN and ViT-Tiny/14 in plain torch.
+"""Encoders by name: a CPU-sized GroupNorm CNN and ViT-Tiny/14 in plain torch over images, and an
+MLP over the env's probe state (the state track).
 
-Both take uint8 images (B, H, W, 3) and return (B, latent_dim) after the latent normalisation.
+The image encoders take uint8 images (B, H, W, 3), the state encoder probe states (B, P); all
+return (B, latent_dim) after the latent normalisation.
 """
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import nn
+
+PIXEL_ENCODERS = ("cnn", "vit_tiny")
+STATE_ENCODERS = ("mlp",)
+
+
+class StateFeatures(nn.Module):
+    """Probe states (..., P) -> standardised features (..., P + #angles): the linear entries,
+    then cos and sin of the angles (``EnvSpec.probe_angles``), so nothing jumps where an angle
+    wraps; ``mean`` and ``std`` are fitted on the training rows (:meth:`fit`) and saved."""
+
+    def __init__(self, probe_dim: int, angles: tuple[int, ...]):
+        super().__init__()
+        self.angles = tuple(int(a) for a in angles)
+        self.linear = tuple(i for i in range(probe_dim) if i not in self.angles)
+        dim = feature_dim(probe_dim, self.angles)
+        self.register_buffer("mean", torch.zeros(dim))
+        self.register_buffer("std", torch.ones(dim))
+
+    def raw(self, s: torch.Tensor) -> torch.Tensor:
+        s = s.double()
+        parts = [s[..., list(self.linear)]]
+        if self.angles:
+            a = s[..., list(self.angles)]
+            parts += [torch.cos(a), torch.sin(a)]
+        return torch.cat(parts, -1).float()
+
+    def fit(self, states: np.ndarray) -> None:
+        f = self.raw(torch.as_tensor(np.asarray(states, np.float64)))
+        self.mean.copy_(f.mean(0))
+        self.std.copy_(f.std(0).clamp_min(1e-6))
+
+    def forward(self, s: torch.Tensor) -> torch.Tensor:
+        return (self.raw(s) - self.mean) / self.std
+
+
+def feature_dim(probe_dim: int, angles: tuple[int, ...]) -> int:
+    return probe_dim + len(angles)
+
+
+class StateMLP(nn.Module):
+    """The state encoder: :class:`StateFeatures`, ``layers`` SiLU layers of ``hidden`` units,
+    then a linear layer to the latent."""
+
+    def __init__(self, probe_dim: int, angles: tuple[int, ...], latent_dim: int,
+                 hidden: int = 256, layers: int = 2):
+        super().__init__()
+        self.features = StateFeatures(probe_dim, angles)
+        dims = [feature_dim(probe_dim, tuple(angles))] + [hidden] * layers
+        mods: list[nn.Module] = []
+        for a, b in zip(dims[:-1], dims[1:]):
+            mods += [nn.Linear(a, b), nn.SiLU()]
+        self.net = nn.Sequential(*mods, nn.Linear(dims[-1], latent_dim))
+
+    def forward(self, states: torch.Tensor) -> torch.Tensor:
+        return self.net(self.features(states))
 
 
 def to_float(images: torch.Tensor) -> torch.Tensor:
@@ -79,21 +137,35 @@ class ViTEncoder(nn.Module):
 
 
 class Encoder(nn.Module):
-    """Backbone + latent normalisation."""
+    """Backbone + latent normalisation. ``obs_dim`` and ``obs_angles`` (the probe state's size
+    and angle indices) are needed by the state encoder only."""
 
     def __init__(self, name: str, resolution: int, latent_dim: int, width: int = 16,
-                 latent_norm: str = "batchnorm"):
+                 latent_norm: str = "batchnorm", *, obs_dim: int = 0,
+                 obs_angles: tuple[int, ...] = (), mlp_hidden: int = 256, mlp_layers: int = 2):
         super().__init__()
+        self.reads_state = name in STATE_ENCODERS
         if name == "cnn":
             self.backbone = CNNEncoder(resolution, latent_dim, width)
         elif name == "vit_tiny":
             self.backbone = ViTEncoder(resolution, latent_dim)
+        elif name == "mlp":
+            if obs_dim < 1:
+                raise ValueError("the mlp state encoder needs the probe state's size (obs_dim)")
+            self.backbone = StateMLP(obs_dim, tuple(obs_angles), latent_dim, mlp_hidden,
+                                     mlp_layers)
         else:
-            raise ValueError(f"unknown encoder {name!r}; choose from cnn, vit_tiny")
+            raise ValueError(f"unknown encoder {name!r}; choose from cnn, vit_tiny, mlp")
         self.norm = LatentNorm(latent_norm, latent_dim)
 
-    def forward(self, images: torch.Tensor) -> torch.Tensor:
-        """uint8 (..., H, W, 3) -> (..., D)."""
-        lead = images.shape[:-3]
-        z = self.backbone(images.reshape(-1, *images.shape[-3:]))
+    def fit(self, states: np.ndarray) -> None:
+        """The state encoder's input standardisation, from the training rows' probe states."""
+        if self.reads_state:
+            self.backbone.features.fit(states)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """uint8 images (..., H, W, 3) or probe states (..., P) -> (..., D)."""
+        event = 1 if self.reads_state else 3
+        lead = obs.shape[:-event]
+        z = self.backbone(obs.reshape(-1, *obs.shape[-event:]))
         return self.norm(z).reshape(*lead, -1)

@@ -30,6 +30,7 @@ from torch import nn
 from envs.config import parse
 from models.config import GCIDMConfig, PlanConfig
 from models.lit import R2, WorldModelModule
+from models.planners import observations
 
 
 class GoalIDM(nn.Module):
@@ -47,42 +48,9 @@ class GoalIDM(nn.Module):
         return self.net(torch.cat([z, z_goal, horizon], -1).float())
 
 
-class GCIDMModule(WorldModelModule):
-    """The GC-IDM MLP plus the frozen LeWM that embeds its inputs.
-
-    ``lewm_hparams`` are the LeWM module's constructor arguments (its ``hparams``); they are saved
-    with this module's hyperparameters so Lightning's ``load_from_checkpoint`` rebuilds the LeWM
-    submodule before loading the (self-contained) state dict.
-    """
-
-    method = "gcidm"
-
-    def __init__(self, model: dict, gcidm: dict, train: dict, *, resolution: int,
-                 action_dim: int, total_steps: int, lewm_hparams: dict):
-        super().__init__(model, train, resolution=resolution, action_dim=action_dim,
-                         total_steps=total_steps)
-        self.cfg = c = parse(GCIDMConfig, gcidm, "gcidm")
-        self.segment = c.segment
-        from models.lewm import LeWMModule
-
-        self.lewm = LeWMModule(**dict(lewm_hparams))
-        self.lewm.requires_grad_(False)
-        self.lewm.eval()
-        # the base built an encoder of its own; GC-IDM has none but the frozen LeWM's
-        self.encoder = self.lewm.encoder
-        self.max_horizon = c.gcidm_max_horizon
-        self.idm = GoalIDM(self.lewm.mcfg.latent_dim, self.block, c.gcidm_hidden)
-        self._r2 = R2()
-
-    def train(self, mode: bool = True):
-        """Lightning switches modes around validation; the LeWM stays in eval mode."""
-        super().train(mode)
-        self.lewm.eval()
-        return self
-
-    def encode(self, frames: torch.Tensor) -> torch.Tensor:
-        """uint8 (..., H, W, 3) -> (..., D) frozen LeWM embeddings."""
-        return self.lewm.encode_emb(frames)
+class GoalIDMBase(WorldModelModule):
+    """A goal-conditioned IDM head trained on pairs of a segment (GC-IDM, and the state
+    oracle's GC policy): a subclass sets ``idm``, ``max_horizon``, ``_r2`` and ``encode``."""
 
     def horizon_feature(self, j: torch.Tensor) -> torch.Tensor:
         """Remaining model steps (...,) -> the normalised input feature (..., 1)."""
@@ -95,7 +63,7 @@ class GCIDMModule(WorldModelModule):
     def losses(self, batch, generator: torch.Generator | None = None) -> dict:
         k = self.mcfg.history
         with torch.no_grad():
-            emb = self.encode(batch["frames"])  # (B, F, D)
+            emb = self.encode(self.observations(batch))  # (B, F, D)
         seg = emb[:, k - 1:].float()  # (B, L+1, D)
         acts = batch["actions"]  # (B, L, fs*A)
         b, L = acts.shape[:2]
@@ -131,6 +99,50 @@ class GCIDMModule(WorldModelModule):
         self.log("val/r2_act", self._r2.compute())
 
 
+class GCIDMModule(GoalIDMBase):
+    """The GC-IDM MLP plus the frozen LeWM that embeds its inputs.
+
+    ``lewm_hparams`` are the LeWM module's constructor arguments (its ``hparams``); they are saved
+    with this module's hyperparameters so Lightning's ``load_from_checkpoint`` rebuilds the LeWM
+    submodule before loading the (self-contained) state dict.
+    """
+
+    method = "gcidm"
+
+    learned_encoder = False  # the frozen LeWM's
+
+    def __init__(self, model: dict, gcidm: dict, train: dict, *, resolution: int,
+                 action_dim: int, total_steps: int, lewm_hparams: dict, obs_dim: int = 0,
+                 obs_angles: tuple[int, ...] = ()):
+        super().__init__(model, train, resolution=resolution, action_dim=action_dim,
+                         total_steps=total_steps, obs_dim=obs_dim, obs_angles=obs_angles)
+        self.cfg = c = parse(GCIDMConfig, gcidm, "gcidm")
+        self.segment = c.segment
+        from models.lewm import LeWMModule
+
+        self.lewm = LeWMModule(**dict(lewm_hparams))
+        self.lewm.requires_grad_(False)
+        self.lewm.eval()
+        self.encoder = self.lewm.encoder  # GC-IDM has no encoder but the frozen LeWM's
+        self.max_horizon = c.gcidm_max_horizon
+        self.idm = GoalIDM(self.lewm.mcfg.latent_dim, self.block, c.gcidm_hidden)
+        self._r2 = R2()
+
+    def train(self, mode: bool = True):
+        """Lightning switches modes around validation; the LeWM stays in eval mode."""
+        super().train(mode)
+        self.lewm.eval()
+        return self
+
+    @property
+    def reads_state(self) -> bool:
+        return self.lewm.reads_state
+
+    def encode(self, obs: torch.Tensor) -> torch.Tensor:
+        """uint8 (..., H, W, 3) frames or probe states (..., P) -> (..., D) frozen LeWM
+        embeddings."""
+        return self.lewm.encode_emb(obs)
+
     @classmethod
     def for_training(cls, kwargs: dict, trains_on: str | None = None, dm=None) -> GCIDMModule:
         """The GC-IDM module to train: the finished LeWM run ``trains_on`` loaded, frozen and
@@ -161,6 +173,7 @@ class GCIDMPlanner:
         self.device = torch.device(device)
         self.module = module.to(self.device).eval()
         self.frame_skip, self.history = module.mcfg.frame_skip, 1
+        self.source = "probe" if module.reads_state else "pixels"
 
     def remaining(self, steps_to_goal: np.ndarray) -> np.ndarray:
         """Model steps to the goal's time index, ceil(steps / frame_skip) in [1, max horizon]."""
@@ -170,9 +183,10 @@ class GCIDMPlanner:
     @torch.no_grad()
     def plan(self, ctx) -> np.ndarray:
         mod = self.module
-        n = len(ctx.pixels)
-        imgs = np.concatenate([ctx.pixels, ctx.goal])  # (2N, H, W, 3)
-        z = mod.encode(torch.from_numpy(np.ascontiguousarray(imgs)).to(self.device))
+        cur, goal = observations(ctx, self.source)
+        n = len(cur)
+        obs = np.concatenate([cur, goal])  # (2N, ...)
+        z = mod.encode(torch.from_numpy(np.ascontiguousarray(obs)).to(self.device))
         j = torch.from_numpy(self.remaining(ctx.steps_to_goal)).to(self.device)  # (N,)
         block = mod.predict(z[:n], z[n:], j)  # (N, fs*A) standardised
         act = mod.unstandardise_blocks(block)[:, :1]  # (N, 1, A) first action of the block

@@ -47,8 +47,8 @@ from torch import nn
 
 from envs.config import parse
 from models.config import LeWMConfig, PlanConfig
-from models.encoders import Encoder
 from models.lit import R2, WorldModelModule
+from models.planners import observations
 
 SIGREG_KNOTS = 17
 SIGREG_TMAX = 3.0
@@ -171,15 +171,16 @@ class LeWMModule(WorldModelModule):
     method = "lewm"
 
     def __init__(self, model: dict, lewm: dict, train: dict, *, resolution: int,
-                 action_dim: int, total_steps: int):
+                 action_dim: int, total_steps: int, obs_dim: int = 0,
+                 obs_angles: tuple[int, ...] = ()):
         super().__init__(model, train, resolution=resolution, action_dim=action_dim,
-                         total_steps=total_steps)
+                         total_steps=total_steps, obs_dim=obs_dim, obs_angles=obs_angles)
         self.cfg = c = parse(LeWMConfig, lewm, "lewm")
         self.segment = c.segment
         m = self.mcfg
         d = m.latent_dim
         # no latent normalisation in the backbone: the BatchNorm projector + SIGReg replace it
-        self.encoder = Encoder(m.encoder, resolution, d, m.cnn_width, "none")
+        self.encoder = self.make_encoder("none")
         self.projector = bn_mlp(d, c.proj_hidden, d)
         self.action_encoder = nn.Sequential(nn.Linear(self.block, 4 * d), nn.SiLU(),
                                             nn.Linear(4 * d, d))
@@ -257,7 +258,7 @@ class LeWMModule(WorldModelModule):
 
     def losses(self, batch, generator: torch.Generator | None = None) -> dict:
         c = self.cfg
-        emb = self.encode(batch["frames"])  # (B, F, D), F = k-1 + L + 1
+        emb = self.encode(self.observations(batch))  # (B, F, D), F = k-1 + L + 1
         inp, act, tgt = self._windows(emb, batch["actions"])
         pred = self.predict(inp, self.action_encoder(act.float()))  # (B*W, w, D)
         pred_mse = F.mse_loss(pred.float(), tgt.float())
@@ -319,6 +320,7 @@ class CEMPlanner:
         self.module = module.to(self.device).eval()
         self.cfg = plan_cfg
         self.frame_skip, self.history = module.mcfg.frame_skip, 1
+        self.source = "probe" if module.reads_state else "pixels"
         self.generator = torch.Generator(device=self.device).manual_seed(int(seed))
 
     @torch.no_grad()
@@ -326,9 +328,10 @@ class CEMPlanner:
         from models.cem import cem
 
         mod, p = self.module, self.cfg
-        n = len(ctx.pixels)
-        imgs = np.concatenate([ctx.pixels, ctx.goal])  # (2N, H, W, 3): one encoder call
-        z = mod.encode_emb(torch.from_numpy(np.ascontiguousarray(imgs)).to(self.device))
+        cur, goal = observations(ctx, self.source)
+        n = len(cur)
+        obs = np.concatenate([cur, goal])  # (2N, ...): one encoder call
+        z = mod.encode_emb(torch.from_numpy(np.ascontiguousarray(obs)).to(self.device))
         z0, zg = z[:n], z[n:]  # (N, D) current, goal
         S, T, d = p.cem_samples, p.cem_horizon, z.shape[-1]
 

@@ -10,7 +10,7 @@ import torch
 
 from envs.config import parse
 from models.config import ModelConfig, RWMConfig, TrainConfig
-from models.encoders import Encoder
+from models.encoders import STATE_ENCODERS, Encoder
 from models.rwm import IDM, rwm_losses
 
 
@@ -116,19 +116,39 @@ class WorldModelModule(L.LightningModule):
     method = ""
     segment: int
     """Model steps of a training sample (the probes use it for the constructed points)."""
+    learned_encoder = True
+    """False for the state oracles: their latent is a fixed function of the probe state."""
 
     def __init__(self, model: dict, train: dict, *, resolution: int, action_dim: int,
-                 total_steps: int):
+                 total_steps: int, obs_dim: int = 0, obs_angles: tuple[int, ...] = ()):
         super().__init__()
         self.save_hyperparameters()  # the arguments of the subclass's __init__ too
         self.mcfg = parse(ModelConfig, model, "model")
         self.tcfg = parse(TrainConfig, train, "train")
         self.resolution, self.action_dim, self.total_steps = resolution, action_dim, total_steps
         self.block = self.mcfg.frame_skip * action_dim
-        self.encoder = Encoder(self.mcfg.encoder, resolution, self.mcfg.latent_dim,
-                               self.mcfg.cnn_width, self.mcfg.latent_norm)
+        self.obs = {"obs_dim": int(obs_dim), "obs_angles": tuple(obs_angles)}
+        """The probe state's size and angles (a state encoder's input; 0 for pixels)."""
+        if self.learned_encoder:
+            self.encoder = self.make_encoder(self.mcfg.latent_norm)
         self.register_buffer("action_mean", torch.zeros(action_dim))
         self.register_buffer("action_std", torch.ones(action_dim))
+
+    def make_encoder(self, latent_norm: str) -> Encoder:
+        """The ``model`` section's encoder with the given latent normalisation."""
+        m = self.mcfg
+        return Encoder(m.encoder, self.resolution, m.latent_dim, m.cnn_width, latent_norm,
+                       mlp_hidden=m.mlp_hidden, mlp_layers=m.mlp_layers, **self.obs)
+
+    @property
+    def reads_state(self) -> bool:
+        """Whether the model observes the probe state (a state encoder or an oracle), not
+        frames."""
+        return not self.learned_encoder or self.mcfg.encoder in STATE_ENCODERS
+
+    def observations(self, batch: dict) -> torch.Tensor:
+        """What the encoder reads of a batch: probe states (B, F, P) or frames (B, F, H, W, 3)."""
+        return batch["probe"] if self.reads_state else batch["frames"]
 
     def set_action_stats(self, mean, std):
         self.action_mean.copy_(torch.as_tensor(mean))
@@ -161,6 +181,8 @@ class WorldModelModule(L.LightningModule):
         the data)."""
         module = cls(**kwargs)
         module.track_state(dm)
+        if dm is not None and module.learned_encoder and module.reads_state:
+            module.encoder.fit(dm.train_probe_states())  # the state encoder's standardisation
         return module
 
     def track_state(self, dm) -> None:
@@ -187,9 +209,9 @@ class RWMModule(WorldModelModule):
     method = "rwm"
 
     def __init__(self, model: dict, rwm: dict, train: dict, *, resolution: int, action_dim: int,
-                 total_steps: int):
+                 total_steps: int, obs_dim: int = 0, obs_angles: tuple[int, ...] = ()):
         super().__init__(model, train, resolution=resolution, action_dim=action_dim,
-                         total_steps=total_steps)
+                         total_steps=total_steps, obs_dim=obs_dim, obs_angles=obs_angles)
         self.cfg = parse(RWMConfig, rwm, "rwm")
         self.segment = self.cfg.segment
         m = self.mcfg
@@ -198,7 +220,7 @@ class RWMModule(WorldModelModule):
 
     def losses(self, batch):
         c = self.cfg
-        z = self.encode(batch["frames"])  # (B, k-1+L+1, D)
+        z = self.encode(self.observations(batch))  # (B, k-1+L+1, D)
         return rwm_losses(z, batch["actions"], self.idm, history=self.mcfg.history,
                           use_int=c.loss_int, use_enc=c.loss_enc, use_consist=c.loss_consist,
                           lambda_enc=c.lambda_enc, lambda_consist=c.lambda_consist,
@@ -220,7 +242,7 @@ class RWMModule(WorldModelModule):
 
     def validation_step(self, batch, batch_idx):
         m = self.mcfg
-        z = self.encode(batch["frames"])
+        z = self.encode(self.observations(batch))
         if getattr(self, "state_probe", None) is not None and "probe" in batch:
             self.state_probe.update(z[:, m.history - 1], batch["probe"][:, m.history - 1])
         # all three terms are always measured on validation, whichever are trained

@@ -34,6 +34,13 @@ class Method:
     on, e.g. GC-IDM on the frozen LeWM."""
 
 
+ENCODER_FIELDS = ("encoder", "latent_dim", "cnn_width", "mlp_hidden", "mlp_layers",
+                  "latent_norm")
+"""The ``model`` fields of the learned encoder (the state oracles have none)."""
+ENCODER_ONLY = {"cnn_width": ("cnn",), "mlp_hidden": ("mlp",), "mlp_layers": ("mlp",)}
+"""``model`` fields read by one kind of encoder only (left out of the keys of the others)."""
+PIXEL_ENCODERS = ("cnn", "vit_tiny")
+
 METHODS: dict[str, Method] = {m.name: m for m in (
     Method("rwm", "models.lit:RWMModule", "models.planners:rwm_planner", "rwm",
            plan_fields=("h", "horizon")),
@@ -43,8 +50,9 @@ METHODS: dict[str, Method] = {m.name: m for m in (
     Method("gcidm", "models.gcidm:GCIDMModule", "models.gcidm:gcidm_planner", "gcidm",
            ignores=("latent_norm",), trains_on="lewm"),
     Method("oracle", "models.oracle:OracleModule", "models.oracle:oracle_planner", "rwm",
-           plan_fields=("h", "horizon"),
-           ignores=("encoder", "latent_dim", "cnn_width", "latent_norm")),
+           plan_fields=("h", "horizon"), ignores=ENCODER_FIELDS),
+    Method("oracle_gc", "models.oracle:OracleGCModule", "models.gcidm:gcidm_planner", "gcidm",
+           ignores=ENCODER_FIELDS),
 )}
 """Learned methods by name (the order of Table 1's columns of work)."""
 
@@ -70,6 +78,31 @@ def method(name: str) -> Method:
     if name not in METHODS:
         raise ValueError(f"unknown method {name!r}; choose from {', '.join(METHODS)}")
     return METHODS[name]
+
+
+def reads_frames(name: str, model) -> bool:
+    """Whether the method, with the ``model`` section ``model``, reads frames (a pixel
+    encoder), rather than probe states (a state encoder, the state oracles)."""
+    return "encoder" not in method(name).ignores and model.encoder in PIXEL_ENCODERS
+
+
+def encoder_inputs(name: str, model, env: str) -> dict:
+    """The constructor arguments a method's state encoder needs (the env's probe-state size and
+    angle indices); none for pixel encoders and the oracles."""
+    if "encoder" in method(name).ignores or model.encoder in PIXEL_ENCODERS:
+        return {}
+    from envs import env_spec
+
+    spec = env_spec(env)
+    return {"obs_dim": spec.probe_state_dim, "obs_angles": tuple(spec.probe_angles)}
+
+
+def model_fields(name: str, model: dict) -> dict:
+    """The ``model`` fields (plain values) that a method's training reads: less those it
+    ignores and those of another kind of encoder (its cache key)."""
+    ignores = method(name).ignores
+    return {k: v for k, v in model.items() if k not in ignores
+            and model.get("encoder") in ENCODER_ONLY.get(k, (model.get("encoder"),))}
 
 
 def module_class(name: str):

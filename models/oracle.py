@@ -22,44 +22,13 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from torch import nn
 
 from envs.config import parse
-from models.config import RWMConfig
+from models.config import GCIDMConfig, RWMConfig
+from models.encoders import StateFeatures, feature_dim
+from models.gcidm import GoalIDM, GoalIDMBase
 from models.lit import R2, WorldModelModule, segment_lengths
 from models.rwm import IDM, rwm_losses
-
-
-def feature_dim(probe_dim: int, angles: tuple[int, ...]) -> int:
-    return probe_dim + len(angles)
-
-
-class StateFeatures(nn.Module):
-    """Probe states (..., P) -> standardised features (..., P + #angles)."""
-
-    def __init__(self, probe_dim: int, angles: tuple[int, ...]):
-        super().__init__()
-        self.angles = tuple(int(a) for a in angles)
-        self.linear = tuple(i for i in range(probe_dim) if i not in self.angles)
-        dim = feature_dim(probe_dim, self.angles)
-        self.register_buffer("mean", torch.zeros(dim))
-        self.register_buffer("std", torch.ones(dim))
-
-    def raw(self, s: torch.Tensor) -> torch.Tensor:
-        s = s.double()
-        parts = [s[..., list(self.linear)]]
-        if self.angles:
-            a = s[..., list(self.angles)]
-            parts += [torch.cos(a), torch.sin(a)]
-        return torch.cat(parts, -1).float()
-
-    def fit(self, states: np.ndarray) -> None:
-        f = self.raw(torch.as_tensor(np.asarray(states, np.float64)))
-        self.mean.copy_(f.mean(0))
-        self.std.copy_(f.std(0).clamp_min(1e-6))
-
-    def forward(self, s: torch.Tensor) -> torch.Tensor:
-        return (self.raw(s) - self.mean) / self.std
 
 
 class OracleModule(WorldModelModule):
@@ -67,6 +36,7 @@ class OracleModule(WorldModelModule):
     latents. The ``model`` section's encoder fields are not read (no image encoder)."""
 
     method = "oracle"
+    learned_encoder = False
 
     def __init__(self, model: dict, rwm: dict, train: dict, *, resolution: int, action_dim: int,
                  total_steps: int, probe_dim: int, probe_angles: tuple[int, ...] = ()):
@@ -74,7 +44,7 @@ class OracleModule(WorldModelModule):
                          total_steps=total_steps)
         self.cfg = parse(RWMConfig, rwm, "rwm")
         self.segment = self.cfg.segment
-        self.encoder = StateFeatures(probe_dim, tuple(probe_angles))  # replaces the image encoder
+        self.encoder = StateFeatures(probe_dim, tuple(probe_angles))  # fixed, fitted once
         dim = feature_dim(probe_dim, tuple(probe_angles))
         self.idm = IDM(dim, self.mcfg.history, self.block, self.cfg.idm_hidden)
         self._r2_enc, self._r2_int = R2(), R2()
@@ -89,8 +59,7 @@ class OracleModule(WorldModelModule):
             raise ValueError("the state oracle needs its DataModule to fit its features")
         spec = env_spec(dm.ds.env)
         mod = cls(**kwargs, probe_dim=spec.probe_state_dim, probe_angles=tuple(spec.probe_angles))
-        rows = np.unique(dm.view.frame_rows(dm.train_anchors).ravel())
-        mod.encoder.fit(dm.ds.probe_state[rows])
+        mod.encoder.fit(dm.train_probe_states())
         return mod
 
     def encode_states(self, states: torch.Tensor) -> torch.Tensor:
@@ -127,6 +96,37 @@ class OracleModule(WorldModelModule):
     def on_validation_epoch_end(self):
         self.log("val/r2_enc", self._r2_enc.compute())
         self.log("val/r2_int", self._r2_int.compute())
+
+
+class OracleGCModule(GoalIDMBase):
+    """The second ceiling: a direct goal-conditioned policy on the true state, i.e. the GC-IDM
+    head (section ``gcidm``: the same MLP, pairs and horizons) over the state oracle's fixed
+    latent instead of a frozen LeWM. It says whether the goals are reachable by any amortised
+    policy trained on this data, without a planner; planning is GC-IDM's (act every env step
+    with the first action of the predicted block)."""
+
+    method = "oracle_gc"
+    learned_encoder = False
+
+    def __init__(self, model: dict, gcidm: dict, train: dict, *, resolution: int,
+                 action_dim: int, total_steps: int, probe_dim: int,
+                 probe_angles: tuple[int, ...] = ()):
+        super().__init__(model, train, resolution=resolution, action_dim=action_dim,
+                         total_steps=total_steps)
+        self.cfg = c = parse(GCIDMConfig, gcidm, "gcidm")
+        self.segment = c.segment
+        self.max_horizon = c.gcidm_max_horizon
+        self.encoder = StateFeatures(probe_dim, tuple(probe_angles))
+        self.idm = GoalIDM(feature_dim(probe_dim, tuple(probe_angles)), self.block,
+                           c.gcidm_hidden)
+        self._r2 = R2()
+
+    def encode(self, states: torch.Tensor) -> torch.Tensor:
+        return self.encoder(states)
+
+    @classmethod
+    def for_training(cls, kwargs: dict, trains_on=None, dm=None) -> OracleGCModule:
+        return OracleModule.for_training.__func__(cls, kwargs, trains_on, dm)
 
 
 def oracle_planner(module: OracleModule, plan, *, seed: int = 0, device="cpu"):

@@ -48,6 +48,14 @@ class PlanContext:
     history_steps: np.ndarray | None = None  # (N, k-1) env step of each history frame
 
 
+def observations(ctx: PlanContext, source: str) -> tuple[np.ndarray, np.ndarray]:
+    """(current, goal) observations of a context for a planner that reads ``source``:
+    ``pixels`` (images) or ``probe`` (probe states: a state encoder or an oracle)."""
+    if source == "probe":
+        return ctx.probe, ctx.goal_probe
+    return ctx.pixels, ctx.goal
+
+
 _episode_ids = itertools.count()
 
 
@@ -71,13 +79,14 @@ class RandomPlanner:
     """Reference row: uniform random actions, one model step at a time."""
 
     name = "random"
+    source = "none"  # reads no observation
 
     def __init__(self, seed: int = 0, frame_skip: int = 5, history: int = 1):
         self.rng = np.random.default_rng(seed)
         self.frame_skip, self.history = frame_skip, history
 
     def plan(self, ctx: PlanContext) -> np.ndarray:
-        n, a = len(ctx.pixels), len(ctx.action_low)
+        n, a = len(ctx.steps_left), len(ctx.action_low)
         return self.rng.uniform(ctx.action_low, ctx.action_high,
                                 (n, self.frame_skip, a)).astype(np.float32)
 
@@ -86,12 +95,13 @@ class NoopPlanner:
     """Reference row: the action that holds still."""
 
     name = "noop"
+    source = "none"  # reads no observation
 
     def __init__(self, frame_skip: int = 5, history: int = 1):
         self.frame_skip, self.history = frame_skip, history
 
     def plan(self, ctx: PlanContext) -> np.ndarray:
-        return np.broadcast_to(ctx.noop, (len(ctx.pixels), self.frame_skip,
+        return np.broadcast_to(ctx.noop, (len(ctx.steps_left), self.frame_skip,
                                           len(ctx.noop))).astype(np.float32).copy()
 
 
@@ -223,10 +233,16 @@ def rwm_planner(module, plan, *, seed: int = 0, device: str | torch.device = "cp
     """The PathPlanner of a trained RWM module with ``plan.h`` and ``plan.horizon`` (the
     planner is deterministic: ``seed`` is not used)."""
     module = module.to(device).eval()
-    encoder = planning_encoder(module.encoder, device)
+    if module.reads_state:  # the state encoder: probe states in, nothing to convert
+        encoder = module.encoder
 
-    def encode(pixels):
-        return encoder(torch.from_numpy(np.ascontiguousarray(pixels)).to(device)).float()
+        def encode(states):
+            return encoder(torch.from_numpy(np.asarray(states, np.float32)).to(device)).float()
+    else:
+        encoder = planning_encoder(module.encoder, device)
+
+        def encode(pixels):
+            return encoder(torch.from_numpy(np.ascontiguousarray(pixels)).to(device)).float()
 
     def decode(hist, nxt):
         blocks = module.idm(hist, nxt)  # (N, H, fs*A) standardised
@@ -234,7 +250,7 @@ def rwm_planner(module, plan, *, seed: int = 0, device: str | torch.device = "cp
 
     m = module.mcfg
     return PathPlanner(encode, decode, frame_skip=m.frame_skip, history=m.history, h=plan.h,
-                       horizon=plan.horizon)
+                       horizon=plan.horizon, source="probe" if module.reads_state else "pixels")
 
 
 class PatchConv2d(torch.nn.Module):

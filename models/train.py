@@ -55,8 +55,8 @@ from envs.files import (
 )
 from envs.procs import note_signal
 from models.config import ModelConfig, TrainConfig, check_logger
+from models.methods import encoder_inputs, module_class, reads_frames
 from models.methods import method as method_spec
-from models.methods import module_class
 
 
 class TrainingFailed(RuntimeError):
@@ -497,11 +497,12 @@ def train(method: str, ds, out: Path, *, model: ModelConfig, section: Section,
     dm = SegmentDataModule(ds, frame_skip=m.frame_skip, segment=section.segment,
                            history=m.history, batch_size=t.batch_size, val_frac=t.val_frac,
                            seed=seed, num_workers=t.num_workers, heldout_frac=t.heldout_frac,
-                           rank=rank, world=world)
+                           rank=rank, world=world, frames=reads_frames(method, model),
+                           val_batches=t.val_batches)
     steps_per_epoch = dm.train_batches
     total = t.epochs * steps_per_epoch if t.epochs > 0 else t.max_steps
     kwargs = dict(**sections, resolution=ds.resolution, action_dim=ds.action_dim,
-                  total_steps=total)
+                  total_steps=total, **encoder_inputs(method, model, ds.env))
     module = module_class(method).for_training(kwargs, trains_on, dm)
     module.set_action_stats(dm.mean, dm.std)
     AtomicCheckpointIO, ResumeState, SafeExceptionCheckpoint, MetricsCSV = _callback_classes()
@@ -558,7 +559,8 @@ def train(method: str, ds, out: Path, *, model: ModelConfig, section: Section,
     trainer.save_checkpoint(final)  # the final weights (a step count val_every may not divide)
     if state.stop:  # asked to stop during the last step: the rerun promotes this checkpoint
         raise KeyboardInterrupt
-    # final validation, so the summary reflects the final weights
+    # final validation on the whole split, so the summary reflects the final weights
+    dm.full_validation()
     trainer.validate(module, datamodule=dm, verbose=False)
     if rank != 0:
         return out

@@ -141,7 +141,17 @@ def decode_strip(env_name: str, ds, feats, state_probe, episodes: np.ndarray, pa
         img_z, img_path = render(from_z), render(from_path)
     finally:
         env.close()
-    truth = ds.pixels(rows)
+    if ds.has_frames:
+        truth = ds.pixels(rows)
+    else:  # a render-free dataset: the true states drawn the same way
+        env = make_env(env_name, resolution=ds.resolution, **ds.env_kwargs)
+        try:
+            truth = []
+            for r in rows:
+                env.set_state(ds.state[r])
+                truth.append(env.render().copy())
+        finally:
+            env.close()
     compose([
         [(f, GREY) for f in truth],
         [(f, BLACK) for f in img_z],

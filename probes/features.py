@@ -213,8 +213,9 @@ def encoder_fn(module):
 
 def encode_rows(module, ds, rows: np.ndarray, *, batch: int = ENCODE_BATCH, device=None,
                 progress=None) -> np.ndarray:
-    """(len(rows), D) float32 encodings of the frames at ``rows`` (eval mode, no grad), on
-    ``device`` (default: the module's); ``progress(done, total)`` after each batch."""
+    """(len(rows), D) float32 encodings of the observations at ``rows`` (frames, or probe
+    states for a state encoder; eval mode, no grad), on ``device`` (default: the module's);
+    ``progress(done, total)`` after each batch."""
     import torch
 
     if device is None:
@@ -223,9 +224,12 @@ def encode_rows(module, ds, rows: np.ndarray, *, batch: int = ENCODE_BATCH, devi
     enc = encoder_fn(module)
     out: list[np.ndarray] = []
     n = len(rows)
+    states = getattr(module, "reads_state", False)
     with torch.no_grad():
         for i in range(0, n, batch):
-            frames = torch.from_numpy(ds.pixels(rows[i: i + batch])).to(device)
+            part = rows[i: i + batch]
+            obs = ds.probe_state[part] if states else ds.pixels(part)
+            frames = torch.from_numpy(obs).to(device)
             out.append(enc(frames).float().cpu().numpy())
             if progress:
                 progress(min(i + batch, n), n)

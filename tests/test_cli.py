@@ -81,7 +81,7 @@ def test_config_shows_every_section_and_its_meaning():
     (["run", "table1", "--env", "mars"], "unknown env 'mars'"),
     (["train", "--env", "tworoom", "--set", "model.lambda_enc=1"], "unknown key"),
     (["eval", "--env", "tworoom", "--set", "eval.train_seeds="], "eval.train_seeds"),
-    (["config", "--set", "model.encoder=resnet"], "input should be 'cnn' or 'vit_tiny'"),
+    (["config", "--set", "model.encoder=resnet"], "input should be 'cnn', 'vit_tiny' or 'mlp'"),
     (["config", "--env", "pusht", "--set", "data.policy=oracle"], "choose from expert, weak"),
 ])
 def test_bad_input_is_one_line_and_exit_2(args, needle, tmp_path):

@@ -56,7 +56,7 @@ def test_override_order_does_not_matter():
     ("nope.lr=1", "unknown config section 'nope'; choose from data, model, rwm"),
     ("train.lr=abc", "bad value 'abc' for train.lr: expected float"),
     ("train.lr", "expected section.field=value"),
-    ("model.encoder=resnet", "model.encoder: input should be 'cnn' or 'vit_tiny'"),
+    ("model.encoder=resnet", "model.encoder: input should be 'cnn', 'vit_tiny' or 'mlp'"),
     ("rwm.loss_int=maybe", "for rwm.loss_int: expected bool"),
     ("eval.train_seeds=", "eval.train_seeds: tuple should have at least 1 item"),
     ("eval.eval_seeds=0,-1", "greater than or equal to 0"),

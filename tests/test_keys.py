@@ -20,10 +20,11 @@ BASE_OVERRIDES = ["data.resolution=28", "train.heldout_frac=0.1"]
 """28 px allows model.encoder=vit_tiny; a held-out fraction allows eval.start_split=heldout."""
 
 DATA = {"data.episodes", "data.episode_steps", "data.resolution", "data.seed",
-        "data.episodes_per_shard", "data.render_every"}  # not data.workers; TwoRoom's policy
+        "data.episodes_per_shard", "data.render_every", "data.render"}  # not data.workers; TwoRoom's policy
 # reads no parameter; data.supersample (MuJoCo envs only) is tested on Reacher below
 SHARED = {"model.encoder", "model.latent_dim", "model.cnn_width", "model.latent_norm",
-          "model.frame_skip", "model.history"}
+          "model.frame_skip", "model.history"}  # not mlp_hidden, mlp_layers: the mlp encoder's
+# (tested with it below)
 TRAIN = {"train.max_steps", "train.epochs", "train.batch_size", "train.lr", "train.weight_decay",
          "train.warmup_frac", "train.grad_clip", "train.precision", "train.val_frac",
          "train.heldout_frac", "train.devices"}  # not val_every, num_workers, threads,
@@ -45,12 +46,14 @@ MODEL_KEY = {
     "lewm": DATA | (SHARED - {"model.latent_norm"}) | LEWM | TRAIN,
     "gcidm": DATA | (SHARED - {"model.latent_norm"}) | LEWM | GCIDM | TRAIN,
     "oracle": DATA | {"model.frame_skip", "model.history"} | RWM | TRAIN,  # no image encoder
+    "oracle_gc": DATA | {"model.frame_skip", "model.history"} | GCIDM | TRAIN,
 }
 EVAL_KEY = {
     "rwm": MODEL_KEY["rwm"] | {"plan.h", "plan.horizon"} | EVAL,
     "lewm": MODEL_KEY["lewm"] | CEM | EVAL,
     "gcidm": MODEL_KEY["gcidm"] | EVAL,
     "oracle": MODEL_KEY["oracle"] | {"plan.h", "plan.horizon"} | EVAL,
+    "oracle_gc": MODEL_KEY["oracle_gc"] | EVAL,
     "random": DATA | {"model.frame_skip"} | EVAL,
     "noop": DATA | {"model.frame_skip"} | EVAL,
 }
@@ -154,3 +157,24 @@ def test_one_device_keys_are_those_of_before(base):
                                                                                   RUNS)
     two = apply_overrides(base, ["train.devices=2"])
     assert model_key(two, "rwm", 0)["train"]["devices"] == 2
+
+
+def test_encoder_fields_enter_only_the_keys_of_their_encoder(base):
+    """cnn_width is the CNN's, mlp_hidden/mlp_layers the state encoder's: each enters a model
+    key only with its encoder, so the CNN runs keep the keys they had before the state track."""
+    state = apply_overrides(base, ["model.encoder=mlp", "data.render=false"])
+    changed = _changed_by(lambda c: model_dir(c, "rwm", 0, RUNS), state)
+    assert {"model.mlp_hidden", "model.mlp_layers"} <= changed
+    assert "model.cnn_width" not in changed
+    # the oracles read no encoder field, with either encoder
+    assert model_dir(state, "oracle", 0, RUNS) == model_dir(
+        apply_overrides(state, ["model.encoder=cnn", "model.mlp_hidden=7"]), "oracle", 0, RUNS)
+
+
+def test_rendered_datasets_keep_their_keys(base):
+    """data.render=true (the default) is left out of the dataset key: the datasets collected
+    before the option keep their folders; false is a different dataset."""
+    from harness.runs import data_key
+
+    assert "render" not in data_key(base)["data"]
+    assert data_key(apply_overrides(base, ["data.render=false"]))["data"]["render"] is False

@@ -69,7 +69,7 @@ def test_named_studies_are_valid():
     ({"plan.h": ["five"]}, "bad choice 'five' for 'plan.h': expected int"),
     ({"plan.h": [5.5]}, "expected int"),
     ({"plan.h": [0]}, "plan.h: input should be greater than or equal to 1"),
-    ({"model.encoder": ["cnn", "resnet"]}, "input should be 'cnn' or 'vit_tiny'"),
+    ({"model.encoder": ["cnn", "resnet"]}, "input should be 'cnn', 'vit_tiny' or 'mlp'"),
     ({"rwm.lambda_enc": [True]}, "expected float"),
     ({"rwm.loss_int": (0, 1)}, "give a list of choices, not a range"),
     ({"train.lr": (1e-3, 1e-4)}, "must be < high"),
