@@ -201,3 +201,44 @@ def test_render_every_keeps_the_simulation_and_renders_only_model_step_frames(tm
     assert np.all(sparse.rendered[view.frame_rows(view.anchors)])  # training reads images only
     with pytest.raises(DatasetError, match="multiple"):
         SegmentView(sparse, frame_skip=2, segment=2, history=1)
+
+
+def test_a_dataset_pickles_as_its_folder(ds_path):
+    """A DataLoader worker or a stage process receives the folder, not the mapped frames: the
+    pickle is a few hundred bytes whatever the dataset's size, and the copy maps the same
+    shards (its pixel arrays own no memory) with the same rows."""
+    import pickle
+
+    from models.data import SegmentSet
+
+    ds = TrajectoryDataset(ds_path, env_id="rwm/TwoRoom-v0")
+    pixel_bytes = sum(p.nbytes for p in ds._pixels)
+    blob = pickle.dumps(ds)
+    assert len(blob) < 1000 < pixel_bytes
+    copy = pickle.loads(blob)
+    assert not copy._pixels[0].flags.owndata
+    assert np.array_equal(copy.pixels(np.arange(5)), ds.pixels(np.arange(5)))
+    assert np.array_equal(copy.action, ds.action) and copy.env_id == ds.env_id
+    view = SegmentView(ds, 5, 2, 3)
+    sset = SegmentSet(view, view.anchors, np.zeros(2, np.float32), np.ones(2, np.float32))
+    # the segment set carries its anchors by value (small), the dataset by folder
+    assert len(pickle.dumps(sset)) < view.anchors.nbytes + 4000
+
+
+def test_render_free_dataset_has_no_frames(tmp_path):
+    """data.render=false: physics only, no pixels column; the probe states and actions are
+    those of the rendered collection (the simulation does not depend on rendering), and asking
+    for frames is an error naming the option."""
+    data = DataConfig(policy="expert", episodes=EPISODES, episode_steps=STEPS, resolution=RES,
+                      workers=1, episodes_per_shard=2, render=False)
+    path = collect("tworoom", data, tmp_path / "state")
+    ds = TrajectoryDataset(path, env_id="rwm/TwoRoom-v0")
+    ref = TrajectoryDataset(_collect(tmp_path / "pixels"))
+    assert not ds.has_frames and ref.has_frames
+    assert json.loads((path / MANIFEST).read_text())["frames"] is False
+    assert np.array_equal(ds.probe_state, ref.probe_state)
+    assert np.array_equal(ds.action, ref.action)
+    assert sum(e["bytes"] for e in ds.manifest["shards"]) < \
+        sum(e["bytes"] for e in ref.manifest["shards"]) / 10
+    with pytest.raises(DatasetError, match="data.render=false"):
+        ds.pixels([0])
