@@ -86,13 +86,16 @@ def _train_rate(args: tuple) -> dict:
     from models.lit import RWMModule
 
     m, t = cfg.model, cfg.train
+    torch.manual_seed(0)
+    from models.methods import encoder_inputs, reads_frames
+
     dm = SegmentDataModule(ds, frame_skip=m.frame_skip, segment=cfg.rwm.segment,
                            history=m.history, batch_size=t.batch_size, val_frac=t.val_frac,
-                           seed=0, num_workers=0)
-    torch.manual_seed(0)
-    module = RWMModule(model=to_dict(m), rwm=to_dict(cfg.rwm), train=to_dict(t),
-                       resolution=ds.resolution, action_dim=ds.action_dim,
-                       total_steps=steps + 2)
+                           seed=0, num_workers=t.num_workers, frames=reads_frames("rwm", m))
+    module = RWMModule.for_training(dict(model=to_dict(m), rwm=to_dict(cfg.rwm),
+                                         train=to_dict(t), resolution=ds.resolution,
+                                         action_dim=ds.action_dim, total_steps=steps + 2,
+                                         **encoder_inputs("rwm", m, cfg.env)), dm=dm)
     warm = 2
     if mode == "lightning":
         import lightning as L
@@ -117,8 +120,12 @@ def _train_rate(args: tuple) -> dict:
         dt = 0.0
         for i in range(steps + warm):
             t0 = time.perf_counter()  # data loading counted, as in Lightning's loop
-            batch = next(it)
-            with torch.autocast("cpu", dtype=torch.bfloat16):
+            batch = next(it, None)
+            if batch is None:  # a new epoch
+                it = iter(dm.train_dataloader())
+                batch = next(it)
+            with torch.autocast("cpu", dtype=torch.bfloat16,
+                                enabled=t.precision.startswith("bf16")):
                 loss = module.losses(batch).total
             opt.zero_grad()
             loss.backward()
