@@ -4,7 +4,9 @@ A pool's workers start with :func:`worker_init`: Ctrl-C is left to the parent (w
 and SIGTERM interrupts the task a worker is running as a ``KeyboardInterrupt`` (so it cleans up
 and saves what it can) or ends an idle worker quietly. :func:`stop_pool` is what the parent does
 when it is interrupted or a task fails for good: cancel what has not started, send SIGTERM to the
-workers it started, and kill those still alive after a grace period.
+workers it started, and kill those still alive after a grace period (:func:`stop_processes` for
+processes started one by one). :func:`tree_rss` is the memory of a process and its descendants,
+which a parent samples to say how much a worker held when it was killed.
 """
 
 from __future__ import annotations
@@ -49,6 +51,12 @@ def stop_pool(pool, grace: float = 60.0) -> None:
     training saves a checkpoint at its next step), SIGKILL those alive after ``grace`` s."""
     procs = list((getattr(pool, "_processes", None) or {}).values())  # public only in 3.14
     pool.shutdown(wait=False, cancel_futures=True)
+    stop_processes(procs, grace)
+
+
+def stop_processes(procs, grace: float = 60.0) -> None:
+    """SIGTERM each ``multiprocessing.Process`` of ``procs`` still alive (by its pid), wait up to
+    ``grace`` s for them all, SIGKILL those still alive."""
     for p in procs:
         if p.is_alive():
             with contextlib.suppress(OSError):
@@ -61,6 +69,62 @@ def stop_pool(pool, grace: float = 60.0) -> None:
             with contextlib.suppress(OSError):
                 os.kill(p.pid, signal.SIGKILL)
             p.join(5)
+
+
+def tree_rss(pid: int) -> int:
+    """The resident memory in bytes of process ``pid`` and all its descendants now (Linux
+    ``/proc``; 0 elsewhere or when it is gone). Shared pages count once per process."""
+    page = os.sysconf("SC_PAGE_SIZE") if hasattr(os, "sysconf") else 4096
+    total = 0
+    for p in _tree(pid):
+        try:
+            with open(f"/proc/{p}/statm", "rb") as f:
+                total += int(f.read().split()[1]) * page
+        except (OSError, ValueError, IndexError):
+            pass
+    return total
+
+
+def _tree(pid: int) -> list[int]:
+    """``pid`` and its descendants (``/proc/<pid>/task/*/children``, else a scan of ``/proc``)."""
+    if not os.path.exists(f"/proc/{pid}"):
+        return []
+    if not os.path.exists(f"/proc/{pid}/task/{pid}/children"):  # no CONFIG_PROC_CHILDREN
+        return _tree_by_scan(pid)
+    out, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        out.append(p)
+        try:
+            tasks = os.listdir(f"/proc/{p}/task")
+        except OSError:
+            continue
+        for t in tasks:
+            try:
+                with open(f"/proc/{p}/task/{t}/children", "rb") as f:
+                    todo += [int(c) for c in f.read().split()]
+            except (OSError, ValueError):
+                pass
+    return out
+
+
+def _tree_by_scan(pid: int) -> list[int]:
+    kids: dict[int, list[int]] = {}
+    for name in os.listdir("/proc"):
+        if not name.isdigit():
+            continue
+        try:
+            with open(f"/proc/{name}/stat", "rb") as f:
+                ppid = int(f.read().rsplit(b")", 1)[1].split()[1])  # after the command name
+        except (OSError, ValueError, IndexError):
+            continue
+        kids.setdefault(ppid, []).append(int(name))
+    out, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        out.append(p)
+        todo += kids.get(p, [])
+    return out
 
 
 _last_signal = signal.SIGINT

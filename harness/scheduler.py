@@ -4,9 +4,13 @@ A job is one stage building one artifact folder; jobs that build the same folder
 several tags, the model that five closed-loop intervals evaluate) are merged, so no artifact is
 built twice. :func:`run_jobs` starts a job only when its inputs are complete, skips complete
 artifacts, and records a failed job (and the jobs that depend on it) instead of stopping the
-others. With ``workers >= 1`` jobs run in a pool of spawned processes with one torch thread each
-(two 1-thread processes share a 2-core machine better than one 2-thread process); with
-``workers=0`` they run here, one after the other (the single-cell commands and the sweeps).
+others. With ``workers >= 1`` jobs run in ``workers`` spawned stage processes with one torch
+thread each (two 1-thread processes share a 2-core machine better than one 2-thread process),
+each running one job at a time; with ``workers=0`` they run here, one after the other (the
+single-cell commands and the sweeps). A stage process that dies (the OOM killer, kill -9, a
+segfault) fails its job only, with one line naming the signal and, for SIGKILL, the peak memory
+that the process and its children held (sampled while it ran); a fresh process takes its place
+for the jobs still to run.
 When several GPUs are visible, each pool worker gets its own (``CUDA_VISIBLE_DEVICES``; a
 training with ``train.devices=k`` gets k), so concurrent cells train and evaluate on different
 GPUs.
@@ -21,16 +25,17 @@ the same way.
 from __future__ import annotations
 
 import os
+import pickle
+import signal
 import time
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
-from multiprocessing import get_context
+from multiprocessing import connection, get_context
 from pathlib import Path
 
 from envs.config import ConfigError
 from envs.dataset import DatasetError
 from envs.files import ArtifactError, DiskFull, disk_full, is_disk_full
-from envs.procs import stop_pool, task, worker_init
+from envs.procs import stop_processes, stop_with_parent, task, tree_rss, worker_init
 from harness.config import Config, check_cell, from_dict, to_dict
 from harness.progress import Bar, console
 from harness.runs import dataset_dir, eval_dir, model_dir, probe_dir
@@ -91,7 +96,7 @@ def merge(jobs: list[Job]) -> list[Job]:
 
 
 def _run_job(kind: str, cfg_dict: dict, method: str, seed: int, runs: str) -> float:
-    """Worker entry point (a fresh spawned process, one torch thread)."""
+    """One job in a stage process (spawned, one torch thread)."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     import torch
 
@@ -103,6 +108,112 @@ def _run_job(kind: str, cfg_dict: dict, method: str, seed: int, runs: str) -> fl
     with task():  # SIGTERM from the parent: stop this job, saving what it can
         run_stage(kind, from_dict(cfg_dict), method, seed, Path(runs))
     return time.perf_counter() - t0
+
+
+_job_fn = _run_job
+"""What a stage process runs for a job, called as ``_run_job`` (tests put a fake stage here)."""
+
+_SAMPLE_S = 0.5
+"""How often the parent samples the memory of each busy stage process (seconds)."""
+
+
+def _worker_main(conn, gpus: str | None, parent: int) -> None:
+    """A stage process (spawned): :func:`envs.procs.worker_init`, its GPUs (set before CUDA is
+    initialised in it), SIGTERM when the parent dies, then the jobs the parent sends, one at a
+    time, each answered ``("ok", wall_s)`` or ``("error", exception)``, until None."""
+    worker_init()
+    stop_with_parent(parent)
+    if gpus is not None:
+        os.environ["CUDA_VISIBLE_DEVICES"] = gpus
+    while True:
+        try:
+            msg = conn.recv()
+        except (EOFError, OSError):  # the parent is gone
+            return
+        if msg is None:
+            return
+        fn, args = msg
+        try:
+            out = ("ok", fn(*args))
+        except (Exception, KeyboardInterrupt) as e:  # KeyboardInterrupt: SIGTERM during a job
+            out = ("error", _portable(e))
+        try:
+            conn.send(out)
+        except OSError:
+            return
+
+
+def _portable(e: BaseException) -> BaseException:
+    """``e`` if it survives pickling (its type decides :func:`fatal`), else its text."""
+    try:
+        pickle.loads(pickle.dumps(e))
+        return e
+    except Exception:
+        return RuntimeError(_error(e))
+
+
+class _Worker:
+    """The parent's handle on one stage process: the job it runs and the peak memory seen."""
+
+    def __init__(self, ctx, gpus: str | None):
+        self.conn, child = ctx.Pipe()
+        self.proc = ctx.Process(target=_worker_main, args=(child, gpus, os.getpid()),
+                                name="stage")
+        self.proc.start()
+        child.close()
+        self.job: Job | None = None
+        self.peak = 0
+
+    def submit(self, job: Job, runs: Path) -> None:
+        self.job, self.peak = job, 0
+        try:
+            self.conn.send((_job_fn, (job.kind, to_dict(job.cfg), job.method, job.seed,
+                                      str(runs))))
+        except OSError:  # it died while idle: the wait below finds it dead
+            pass
+
+    def sample(self) -> None:
+        self.peak = max(self.peak, tree_rss(self.proc.pid))
+
+    def result(self) -> tuple[str, object]:
+        """Once its pipe or process is ready: ``("ok", wall_s)``, ``("error", exception)`` or
+        ``("died", exit code)``."""
+        try:
+            if self.conn.poll():
+                return self.conn.recv()
+        except (EOFError, OSError):
+            pass
+        except Exception as e:  # an answer that does not unpickle
+            return "error", RuntimeError(f"unreadable answer of the stage process: {_error(e)}")
+        self.proc.join(5)
+        if self.proc.is_alive():  # its pipe closed, the process not gone: end it
+            self.proc.kill()
+            self.proc.join(5)
+        return "died", self.proc.exitcode
+
+
+def _size(n: int) -> str:
+    return f"{n / 1e9:.1f} GB" if n >= 1e9 else f"{n / 1e6:.0f} MB"
+
+
+def died(exitcode: int | None, peak: int = 0) -> str:
+    """The one-line reason of a job whose stage process ended without an answer: the signal
+    that killed it (for SIGKILL, likely the OOM killer: the ``peak`` RSS seen, in bytes) or its
+    exit code, and that the same command resumes it."""
+    if exitcode is not None and exitcode < 0:
+        sig = -exitcode
+        try:
+            name = signal.Signals(sig).name
+        except ValueError:
+            name = "an unknown signal"
+        what = f"the stage process was killed by {name} (signal {sig})"
+        if sig == signal.SIGKILL:
+            what += " - likely out of memory"
+            if peak:
+                what += f" (peak RSS {_size(peak)} of the process and its children)"
+    else:
+        what = f"the stage process exited with code {exitcode} before finishing its job"
+    return f"{what}; run the same command again to resume it"
 
 
 def visible_gpus() -> list[str]:
@@ -235,54 +346,91 @@ def run_jobs(jobs: list[Job], runs: Path, workers: int = 0, title: str = "jobs"
                     raise f from None
                 failed[j.folder] = _error(e)
         return {labels[f]: msg for f, msg in failed.items()}
-    ctx = get_context("spawn")
-    running: dict = {}
     slots = _gpu_slots(todo, workers)  # several GPUs visible: one (or train.devices) per worker
-    with Bar(title, len(todo)) as bar, ProcessPoolExecutor(
-            workers, mp_context=ctx, initializer=_init_worker,
-            initargs=(slots, ctx.Value("i", 0))) as pool:
+    procs: list[_Worker | None] = [None] * workers
+    with Bar(title, len(todo)) as bar:
         try:
-            _run_pool(pool, workers, todo, done, failed, running, bar, runs)
+            _run_workers(procs, slots, todo, done, failed, bar, runs)
         except BaseException:  # interrupted, or a fatal error: stop the workers now
-            stop_pool(pool)
+            stop_processes([w.proc for w in procs if w is not None])
             raise
+        _close(procs)
     return {labels[f]: msg for f, msg in failed.items()}
 
 
-def _run_pool(pool, workers: int, todo: list[Job], done: set, failed: dict, running: dict, bar,
-              runs: Path) -> None:
+def _run_workers(procs: list, slots: list[str | None], todo: list[Job], done: set,
+                 failed: dict, bar, runs: Path) -> None:
+    """Run ``todo`` on the stage processes ``procs`` (started on first use, and again after one
+    died), each job once its inputs are done; record each failure in ``failed``."""
+    ctx = get_context("spawn")
     finished = 0
-    while todo or running:
+
+    def busy() -> list[_Worker]:
+        return [w for w in procs if w is not None and w.job is not None]
+
+    while todo or busy():
         for j in [j for j in todo if any(d in failed for d in j.deps)]:
             failed[j.folder] = "dependency failed"
             todo.remove(j)
             finished += 1
         for j in [j for j in todo if all(d in done for d in j.deps)]:
-            if len(running) >= workers:
+            free = [i for i, w in enumerate(procs) if w is None or w.job is None]
+            if not free:
                 break
-            fut = pool.submit(_run_job, j.kind, to_dict(j.cfg), j.method, j.seed, str(runs))
-            running[fut] = j
+            i = free[0]
+            if procs[i] is None or not procs[i].proc.is_alive():
+                if procs[i] is not None:
+                    procs[i].proc.join(1)
+                procs[i] = _Worker(ctx, slots[i])
+            procs[i].submit(j, runs)
             todo.remove(j)
+        running = busy()
         if not running:
             for j in todo:  # nothing runnable: a dependency outside the job list
                 failed[j.folder] = "unmet dependency"
             break
-        bar.update(finished, info=", ".join(j.label() for j in running.values()))
-        complete, _ = wait(list(running), return_when=FIRST_COMPLETED)
-        for fut in complete:
-            j = running.pop(fut)
+        bar.update(finished, info=", ".join(w.job.label() for w in running))
+        ready = set(connection.wait([w.conn for w in running] + [w.proc.sentinel for w in running],
+                                    timeout=_SAMPLE_S))
+        for w in running:
+            if w.conn not in ready and w.proc.sentinel not in ready:
+                w.sample()
+                continue
+            j, w.job = w.job, None
             finished += 1
-            try:
-                fut.result()
+            what, value = w.result()
+            if what == "ok":
                 done.add(j.folder)
-            except KeyboardInterrupt:
-                raise
-            except Exception as e:  # recorded per cell; the table marks it
-                if (f := fatal(e)) is not None:
+            elif what == "died":  # the OOM killer, kill -9, a segfault: this job only
+                failed[j.folder] = died(value, w.peak)
+                console.print(f"[red]failed[/red] {j.label()}: {failed[j.folder]}")
+                w.conn.close()
+                procs[procs.index(w)] = None  # a fresh process for the next job
+            elif isinstance(value, KeyboardInterrupt):  # SIGTERM to the stage process
+                raise value
+            else:  # recorded per cell; the table marks it
+                if (f := fatal(value)) is not None:
                     raise f from None
-                failed[j.folder] = _error(e)
-                console.print(f"[red]failed[/red] {j.label()}: {e}")
-        bar.update(finished, info=", ".join(j.label() for j in running.values()))
+                failed[j.folder] = _error(value)
+                console.print(f"[red]failed[/red] {j.label()}: {value}")
+        bar.update(finished, info=", ".join(w.job.label() for w in busy()))
+
+
+def _close(procs: list) -> None:
+    """End the idle stage processes: None to each, then SIGKILL (by pid) any still alive."""
+    for w in procs:
+        if w is not None and w.proc.is_alive():
+            try:
+                w.conn.send(None)
+            except OSError:
+                pass
+    for w in procs:
+        if w is not None:
+            w.proc.join(10)
+            if w.proc.is_alive():
+                w.proc.kill()
+                w.proc.join(5)
+            w.conn.close()
 
 
 class StageFailed(RuntimeError):
