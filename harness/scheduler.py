@@ -141,6 +141,8 @@ def _worker_main(conn, gpus: str | None, parent: int) -> None:
             conn.send(out)
         except OSError:
             return
+        if isinstance(out[1], KeyboardInterrupt):  # asked to stop: it saved what it could
+            return
 
 
 def _portable(e: BaseException) -> BaseException:

@@ -19,15 +19,20 @@ from pathlib import Path
 
 import pytest
 
-from envs.procs import tree_rss
+from envs.procs import stop_processes, task, tree_rss
 from harness import scheduler
 from harness.scheduler import Job, died, run_jobs
 
 
 def fake_stage(kind: str, cfg_dict: dict, method: str, seed: int, runs: str) -> float:
     """A stage job in a stage process: ``oom`` holds 200 MB for a while then is killed by its
-    pid with SIGKILL, ``segv`` gets SIGSEGV, ``env`` fails with its CUDA_VISIBLE_DEVICES, the
-    others write ``<kind>-<method>.done`` under ``runs``."""
+    pid with SIGKILL, ``segv`` gets SIGSEGV, ``env`` fails with its CUDA_VISIBLE_DEVICES,
+    ``sleep`` sleeps as a task (SIGTERM interrupts it), the others write
+    ``<kind>-<method>.done`` under ``runs``."""
+    if method == "sleep":
+        with task():
+            (Path(runs) / "sleeping").write_text(str(os.getpid()))
+            time.sleep(60)
     if method == "oom":
         hog = b"\x01" * (200 * 2**20)  # resident
         time.sleep(1.5)  # sampled by the parent meanwhile
@@ -91,6 +96,29 @@ def test_each_stage_process_gets_its_gpus_and_a_fresh_one_the_same(fake, tmp_pat
                                                             "SIGSEGV")
     assert len(failures) == 3
     assert set(failures.values()) == {"RuntimeError: gpus=0", "RuntimeError: gpus=1"}
+
+
+def test_sigterm_stops_a_busy_stage_process_promptly(fake, tmp_path, smoke_cfg):
+    """What Ctrl-C or SIGTERM to the command does to its stage processes: the job gets a
+    KeyboardInterrupt (a training saves a checkpoint), answers it and the process ends."""
+    from multiprocessing import get_context
+
+    w = scheduler._Worker(get_context("spawn"), None)
+    try:
+        w.submit(Job("train", smoke_cfg("tworoom"), tmp_path / "m", "sleep"), tmp_path)
+        t0 = time.monotonic()
+        while not (tmp_path / "sleeping").exists():
+            assert w.proc.is_alive() and time.monotonic() - t0 < 60
+            time.sleep(0.05)
+        t0 = time.monotonic()
+        stop_processes([w.proc], grace=30)
+        assert time.monotonic() - t0 < 10 and w.proc.exitcode == 0
+        what, value = w.result()
+        assert what == "error" and isinstance(value, KeyboardInterrupt)
+    finally:
+        if w.proc.is_alive():
+            w.proc.kill()  # by the pid we started
+            w.proc.join()
 
 
 def test_the_reason_of_each_way_to_die():
