@@ -27,7 +27,7 @@ from harness.scheduler import Job, died, run_jobs
 def fake_stage(kind: str, cfg_dict: dict, method: str, seed: int, runs: str) -> float:
     """A stage job in a stage process: ``oom`` holds 200 MB for a while then is killed by its
     pid with SIGKILL, ``segv`` gets SIGSEGV, ``env`` fails with its CUDA_VISIBLE_DEVICES,
-    ``sleep`` sleeps as a task (SIGTERM interrupts it), the others write
+    ``sleep`` sleeps as a task (SIGTERM interrupts it), ``full`` is a full disk, the others write
     ``<kind>-<method>.done`` under ``runs``."""
     if method == "sleep":
         with task():
@@ -40,6 +40,13 @@ def fake_stage(kind: str, cfg_dict: dict, method: str, seed: int, runs: str) -> 
         del hog
     if method == "segv":
         os.kill(os.getpid(), signal.SIGSEGV)
+    if method == "full":
+        t0 = time.monotonic()
+        while not (Path(runs) / "sleeping").exists() and time.monotonic() - t0 < 30:
+            time.sleep(0.05)  # while ``sleep`` runs
+        from envs.files import DiskFull
+
+        raise DiskFull(f"no space left on device while writing {runs}/x")
     if method == "env":
         time.sleep(0.5)
         raise RuntimeError(f"gpus={os.environ.get('CUDA_VISIBLE_DEVICES')}")
@@ -119,6 +126,23 @@ def test_sigterm_stops_a_busy_stage_process_promptly(fake, tmp_path, smoke_cfg):
         if w.proc.is_alive():
             w.proc.kill()  # by the pid we started
             w.proc.join()
+
+
+def test_a_fatal_error_in_a_stage_process_stops_the_run_and_the_others_promptly(
+        fake, tmp_path, smoke_cfg):
+    cfg = smoke_cfg("tworoom")
+    data = Job("collect", cfg, tmp_path / "data")
+    jobs = [data, Job("train", cfg, tmp_path / "m0", "sleep", 0, (data.folder,)),
+            Job("train", cfg, tmp_path / "m1", "full", 0, (data.folder,)),
+            Job("train", cfg, tmp_path / "m2", "rwm", 0, (data.folder,))]
+    t0 = time.monotonic()
+    with pytest.raises(scheduler.Fatal, match="no space left on device while writing"):
+        run_jobs(jobs, tmp_path, workers=2)
+    assert time.monotonic() - t0 < 30
+    pid = int((tmp_path / "sleeping").read_text())
+    assert not Path(f"/proc/{pid}").exists() or Path(f"/proc/{pid}/stat").read_text().split(
+        ")")[1].split()[0] == "Z"  # stopped (gone, or not reaped yet)
+    assert not (tmp_path / "train-rwm.done").exists()
 
 
 def test_the_reason_of_each_way_to_die():
