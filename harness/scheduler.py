@@ -405,7 +405,7 @@ def _run_workers(procs: list, slots: list[str | None], todo: list[Job], done: se
                 done.add(j.folder)
             elif what == "died":  # the OOM killer, kill -9, a segfault: this job only
                 failed[j.folder] = died(value, w.peak)
-                console.print(f"[red]failed[/red] {j.label()}: {failed[j.folder]}")
+                console.print(f"[red]failed[/red] {j.label()}: {failed[j.folder]}", soft_wrap=True)
                 w.conn.close()
                 procs[procs.index(w)] = None  # a fresh process for the next job
             elif isinstance(value, KeyboardInterrupt):  # SIGTERM to the stage process
@@ -414,7 +414,7 @@ def _run_workers(procs: list, slots: list[str | None], todo: list[Job], done: se
                 if (f := fatal(value)) is not None:
                     raise f from None
                 failed[j.folder] = _error(value)
-                console.print(f"[red]failed[/red] {j.label()}: {value}")
+                console.print(f"[red]failed[/red] {j.label()}: {value}", soft_wrap=True)
         bar.update(finished, info=", ".join(w.job.label() for w in busy()))
 
 

@@ -85,7 +85,8 @@ def test_a_killed_stage_process_is_one_line_and_the_other_cells_go_on(fake, tmp_
     for done in ("collect-", "train-rwm", "eval-rwm"):  # the other cell went on
         assert (tmp_path / f"{done}.done").exists(), done
     out = capsys.readouterr()
-    assert f"train tworoom oom s0: {oom}" in " ".join((out.out + out.err).split())
+    lines = (out.out + out.err).splitlines()
+    assert any(ln.endswith(f"train tworoom oom s0: {oom}") for ln in lines), lines  # one line
     assert "Traceback" not in out.out + out.err
 
 
@@ -215,9 +216,12 @@ def test_a_training_killed_by_sigkill_fails_its_cell_only_and_the_rerun_resumes(
         if p.poll() is None:
             os.killpg(p.pid, signal.SIGKILL)  # the group of the command we started
             p.communicate()
+    print("\n".join(ln for ln in out.splitlines() if "failed" in ln))
     assert p.returncode == 1, out
     assert "Traceback" not in out
     line = " ".join(out.split())
+    assert re.search(r"^failed train tworoom rwm s0: the stage process was killed by SIGKILL .*"
+                     r"peak RSS .*; run the same command again to resume it$", out, re.M), out
     assert re.search(r"failed cell train tworoom rwm s0: the stage process was killed by SIGKILL "
                      r"\(signal 9\) - likely out of memory \(peak RSS \d+(\.\d)? [MG]B of the "
                      r"process and its children\); run the same command again to resume it",
