@@ -12,7 +12,7 @@ import pandas as pd
 
 ENV_ORDER = ["pusht", "cube", "reacher", "tworoom"]
 """Column order of the paper's Table 1."""
-METHOD_ORDER = ["rwm", "gcidm", "lewm", "oracle", "random", "noop"]
+METHOD_ORDER = ["rwm", "gcidm", "lewm", "oracle", "oracle_gc", "random", "noop"]
 
 
 def per_checkpoint(df: pd.DataFrame, keys=("env", "method"), value: str = "success",

@@ -33,7 +33,7 @@ from reports.tables import (  # noqa: E402
 )
 
 COLORS = {"rwm": "#2b6cb0", "lewm": "#dd6b20", "gcidm": "#38a169", "oracle": "#805ad5",
-          "random": "#a0aec0",
+          "oracle_gc": "#b794f4", "random": "#a0aec0",
           "noop": "#4a5568", "macro": "#1a202c", "pusht": "#2b6cb0", "cube": "#d53f8c",
           "reacher": "#38a169", "tworoom": "#dd6b20",
           "z": "#2b6cb0", "z_tilde": "#90cdf4", "z_z": "#2f855a", "z_ztilde": "#68d391",

@@ -21,13 +21,17 @@ from reports.aggregate import ENV_ORDER, METHOD_ORDER, fmt, mean_std, sr_table
 ENV_LABEL = {"pusht": "PushT", "cube": "Cube", "reacher": "Reacher", "tworoom": "TwoRoom",
              "macro": "Macro"}
 METHOD_LABEL = {"rwm": "RWM", "lewm": "LeWM (CEM)", "gcidm": "GC-IDM",
-                "oracle": "state oracle", "random": "random actions", "noop": "no-op"}
+                "oracle": "state oracle", "oracle_gc": "GC state oracle",
+                "random": "random actions", "noop": "no-op"}
 METHOD_INFERENCE = {"rwm": "Representation plan + IDM", "lewm": "CEM", "gcidm":
                     "Goal-conditioned IDM", "oracle": "RWM plan + IDM on the true state",
+                    "oracle_gc": "GC policy on the true state",
                     "random": "uniform random actions", "noop": "zero action"}
 LEARNED = ("rwm", "gcidm", "lewm")
-CEILING = ("oracle",)
-"""Rows that bound what the data and the planner allow (the state oracle)."""
+CEILING = ("oracle", "oracle_gc")
+"""Rows that bound what the data and the planner allow: the state oracle (RWM's planner and IDM
+on the true state) and, in the state track, the GC policy on the true state (the GC-IDM head
+over the state oracle's fixed latent)."""
 REFERENCE = ("random", "noop")
 FORMATS = ("md", "tex", "html")
 LOSS_TERMS = ("loss_int", "loss_enc", "loss_consist")
@@ -133,12 +137,27 @@ def sr_long(df: pd.DataFrame, keys=("env", "method"), hard_only: bool = False,
 
 
 # --- Table 1 -------------------------------------------------------------------------------------
-def table1_spec(df: pd.DataFrame, with_published: bool = True) -> Table:
-    """Table 1: our rows (all goals, hard goals), the floors random/no-op, then the paper's."""
+def _ceiling_title(members: list[str], label: str) -> str:
+    if members == ["oracle"]:
+        return f"Ceiling: RWM's planner and IDM on the true state, measured ({label})"
+    return f"Ceilings: the true state as the latent, measured ({label})"
+
+
+def table1_spec(df: pd.DataFrame, with_published: bool = True,
+                floors: pd.DataFrame | None = None, floors_from: str = "") -> Table:
+    """Table 1: our rows (all goals, hard goals), the ceilings (the state oracles), the floors
+    random/no-op, then the paper's. ``floors``: rows of another results folder (``floors_from``)
+    whose random/no-op rows stand in for floors these rows lack (the state track's Table 1
+    borrows the pixel track's: the floors use no observation), on the envs measured here."""
     measured = envs_in(df) if len(df) else []
     envs = list(ENV_ORDER) + [e for e in measured if e not in ENV_ORDER]
     cols = ["Method", "Inference"] + [env_label(e) for e in envs] + ["Macro", "Seeds"]
     blocks: list[Block] = []
+    borrowed = None
+    if len(df) and floors is not None and len(floors) and "method" in floors and "env" in floors \
+            and not set(REFERENCE) & set(df["method"]):
+        borrowed = floors[floors["method"].isin(REFERENCE) & floors["env"].isin(measured)]
+        borrowed = borrowed if len(borrowed) else None
     if len(df):
         present = list(pd.unique(df["method"]))
         order = [m for m in METHOD_ORDER if m in present] + sorted(
@@ -149,15 +168,21 @@ def table1_spec(df: pd.DataFrame, with_published: bool = True) -> Table:
             if not len(d):
                 continue
             long = sr_long(df, hard_only=hard)
-            for kind, members, title in (
-                    ("measured", [m for m in order if m not in REFERENCE + CEILING],
-                     f"Ours, measured ({label})"),
-                    ("reference", [m for m in order if m in CEILING],
-                     f"Ceiling: RWM's planner and IDM on the true state, measured ({label})"),
-                    ("reference", [m for m in order if m in REFERENCE],
-                     f"Reference floors, measured ({label})")):
+            groups = [("measured", [m for m in order if m not in REFERENCE + CEILING],
+                       f"Ours, measured ({label})", long, d),
+                      ("reference", [m for m in order if m in CEILING],
+                       _ceiling_title([m for m in order if m in CEILING], label), long, d),
+                      ("reference", [m for m in order if m in REFERENCE],
+                       f"Reference floors, measured ({label})", long, d)]
+            if borrowed is not None and (not hard or "hard" in borrowed):
+                bd = borrowed[borrowed["hard"].astype(bool)] if hard else borrowed
+                groups[-1] = ("reference", [m for m in REFERENCE if m in set(bd["method"])],
+                              f"Reference floors, measured in {floors_from or 'another run'} "
+                              f"(they use no observation) ({label})",
+                              sr_long(borrowed, hard_only=hard), bd)
+            for kind, members, title, lg, dd in groups:
                 rows = [[method_label(m), METHOD_INFERENCE.get(m, "")]
-                        + _cells(long, "method", m, envs) + [_seeds(d, method=m)]
+                        + _cells(lg, "method", m, envs) + [_seeds(dd, method=m)]
                         for m in members]
                 if rows:
                     blocks.append(Block(title, rows, kind))
@@ -587,13 +612,16 @@ def table2_spec(df: pd.DataFrame, meta: dict | None = None, with_published: bool
 
 
 def experiment_tables(experiment: str, df: pd.DataFrame, published: bool = True,
-                      meta: dict | None = None) -> list[Table]:
+                      meta: dict | None = None, floors: pd.DataFrame | None = None,
+                      floors_from: str = "") -> list[Table]:
     """The tables of one experiment's rows (the report's and the terminal's); ``meta`` is the
-    results folder's meta.json (the scaling table reads its models' metrics there)."""
+    results folder's meta.json (the scaling table reads its models' metrics there); ``floors``
+    and ``floors_from``: Table 1's borrowed floors (:func:`table1_spec`)."""
     if experiment == "scaling":
         return [scaling_spec(df, scaling_models(meta or {}))]
     if experiment == "table1":
-        return [table1_spec(df, with_published=published)]
+        return [table1_spec(df, with_published=published, floors=floors,
+                            floors_from=floors_from)]
     if experiment == "table2":
         return [table2_spec(df, meta, with_published=published)]
     if experiment == "table3":
