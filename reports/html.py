@@ -21,9 +21,9 @@ import pandas as pd
 from jinja2 import Environment, FileSystemLoader, select_autoescape
 from markupsafe import Markup
 
-from reports import claims, figures, tables
+from reports import bootstrap, claims, figures, tables
 from reports import published as pub
-from reports.results import ResultSet, find
+from reports.results import TRACK_LABEL, ResultSet, find, track_of, tracks
 
 EXPERIMENTS = ("table1", "table3", "closeloop", "probes", "scaling")
 """The paper's parts, always shown (with "no results yet" when missing); result folders of other
@@ -260,10 +260,13 @@ SR_SECTIONS = {
 """The evaluation experiments with a figure of their own; others get the table only."""
 
 
-def section_sr(rs: ResultSet, out: Path) -> dict:
-    """An evaluation experiment: its tables, its figure and one episode strip per cell kind."""
+def section_sr(rs: ResultSet, out: Path, floors: ResultSet | None = None) -> dict:
+    """An evaluation experiment: its tables, its figure and one episode strip per cell kind;
+    ``floors``: a results folder whose random/no-op rows Table 1 shows where ``rs`` has none
+    (the state track's, from the pixel track's)."""
     sec = _section_common(rs)
-    for t in tables.experiment_tables(rs.experiment, rs.df, meta=rs.meta):
+    fl = dict(floors=floors.df, floors_from=floors.name) if floors is not None else {}
+    for t in tables.experiment_tables(rs.experiment, rs.df, meta=rs.meta, **fl):
         sec["tables"].append(_write_table(t, rs.name, out))
     figure, suffix, caption, by, what = SR_SECTIONS.get(rs.experiment,
                                                         (None, "", "", "tag", "tag"))
@@ -319,20 +322,44 @@ BUILDERS = {"probes": section_probes, "scaling": section_scaling}
 
 # --- the claims ledger and the data -------------------------------------------------------------
 def primary(found: list[ResultSet]) -> dict[str, ResultSet]:
-    """Per experiment, the result set the ledger reads: the first usable one in ``find``'s order
-    (best preset first, a full run before a restricted one)."""
-    out: dict[str, ResultSet] = {}
-    for rs in found:
-        if rs.usable and rs.experiment not in out:
-            out[rs.experiment] = rs
-    return out
+    """Per experiment, the result set the (first track's) ledger reads: the first usable one
+    in ``find``'s order (best pixel preset first, a full run before a restricted one; the state
+    preset's only where no pixel preset ran)."""
+    picked = tracks(found)
+    return next(iter(picked.values()), {})
+
+
+def track_title(track: str, picked: dict[str, ResultSet]) -> str:
+    """``"Pixels (quick)"``: the track and the presets its results are read from (Table 1's
+    first)."""
+    order = ["table1", *sorted(set(picked) - {"table1"})]
+    presets = list(dict.fromkeys(picked[k].preset for k in order if k in picked))
+    return f"{TRACK_LABEL.get(track, track)} ({', '.join(presets)})"
 
 
 def ledger_context(found: list[ResultSet]) -> dict:
-    picked = primary(found)
-    rows = claims.ledger({k: v.df for k, v in picked.items()})
-    return {"rows": [c.__dict__ for c in rows], "summary": claims.summary(rows),
-            "sources": {k: f"{v.name} (preset {v.preset})" for k, v in picked.items()}}
+    """One claims ledger per track (the best pixel preset's results, the state preset's), or
+    one of nothing measured; titled by track when there are two."""
+    picked = tracks(found) or {"pixels": {}}
+    out = []
+    for track, sets in picked.items():
+        rows = claims.ledger({k: v.df for k, v in sets.items()})
+        out.append({"id": track, "title": track_title(track, sets) if len(picked) > 1 else "",
+                    "rows": [c.__dict__ for c in rows], "summary": claims.summary(rows),
+                    "sources": {k: f"{v.name} (preset {v.preset})" for k, v in sets.items()}})
+    return {"tracks": out, "summary": "; ".join(
+                (f"{t['title']}: " if t["title"] else "") + t["summary"] for t in out),
+            "bootstrap": bootstrap.describe()}
+
+
+def _track_labels(found: list[ResultSet]) -> dict[str, str]:
+    """Results folder name -> its track's heading (``"Pixels (quick)"``, ``"State (state)"``)
+    for each experiment's picked result set; none when only one track has results."""
+    picked = tracks(found)
+    if len(picked) < 2:
+        return {}
+    return {rs.name: f"{TRACK_LABEL.get(t, t)} ({rs.preset})"
+            for t, sets in picked.items() for rs in sets.values()}
 
 
 def data_rows(found: list[ResultSet]) -> tuple[list[str], list[list[str]]]:
@@ -374,9 +401,13 @@ def build(runs: Path, out: Path | None = None) -> Report:
     names = list(EXPERIMENTS) + sorted({rs.experiment for rs in found}
                                        - set(EXPERIMENTS) - {"?"})
     parts = []
+    labels = _track_labels(found)
+    picked = tracks(found)
     for exp in names:
         sections = []
-        for rs in (r for r in found if r.experiment == exp):
+        mine = [r for r in found if r.experiment == exp]  # each track's pick first, in order
+        picks = [r for t in tracks(mine).values() for r in t.values()] if labels else []
+        for rs in picks + [r for r in mine if r not in picks]:
             if rs.error and rs.df is None:
                 report.errors.append(f"{rs.name}: {rs.error}")
                 sections.append({**_section_common(rs), "empty": True})
@@ -386,13 +417,18 @@ def build(runs: Path, out: Path | None = None) -> Report:
                                  "error": rs.error or "no result rows"})
                 continue
             try:
-                sec = BUILDERS.get(exp, section_sr)(rs, out)
+                if exp == "table1" and rs.name in labels and track_of(rs) == "state" \
+                        and "table1" in picked.get("pixels", {}):  # its floors: the pixels'
+                    sec = section_sr(rs, out, floors=picked["pixels"]["table1"])
+                else:
+                    sec = BUILDERS.get(exp, section_sr)(rs, out)
             except Exception as e:  # one broken result set must not sink the whole report
                 report.errors.append(f"{rs.name}: {type(e).__name__}: {e}")
                 sec = {**_section_common(rs), "empty": True,
                        "error": f"could not build: {type(e).__name__}: {e}"}
             sec["figures"] = [f for f in sec["figures"] if f]
             sec["strips"] = [f for f in sec["strips"] if f]
+            sec["track"] = labels.get(rs.name, "")
             sections.append(sec)
         ok = [s for s in sections if not s.get("empty")]
         (report.present if ok else report.missing).append(exp)

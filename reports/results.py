@@ -19,6 +19,11 @@ import pandas as pd
 SCHEMA_VERSION = 1
 """The ``meta.json`` schema this reader understands."""
 PRESET_ORDER = ("paper", "quick", "smoke")
+"""The pixel presets, best first."""
+STATE_PRESET = "state"
+"""The preset of the state track (the methods on the true state, meta.json ``"preset"``)."""
+TRACKS = ("pixels", "state")
+TRACK_LABEL = {"pixels": "Pixels", "state": "State"}
 
 
 @dataclass
@@ -81,16 +86,33 @@ def read(folder: Path) -> ResultSet:
     return rs
 
 
+def track_of(rs: ResultSet) -> str:
+    """``state`` for the state preset's results, ``pixels`` for every other preset's."""
+    return "state" if rs.preset == STATE_PRESET else "pixels"
+
+
 def _rank(rs: ResultSet) -> tuple:
     p = rs.preset
-    return (PRESET_ORDER.index(p) if p in PRESET_ORDER else len(PRESET_ORDER), p, rs.name)
+    order = (*PRESET_ORDER, STATE_PRESET)
+    return (order.index(p) if p in order else len(order), p, rs.name)
 
 
 def find(runs: Path) -> list[ResultSet]:
-    """Every results folder of a runs folder, best preset first (paper, quick, smoke, others),
-    the full experiment before its restricted runs."""
+    """Every results folder of a runs folder, best preset first (paper, quick, smoke, then the
+    state track's, then others), the full experiment before its restricted runs."""
     root = Path(runs) / "results"
     if not root.is_dir():
         return []
     found = [read(d) for d in sorted(root.iterdir()) if d.is_dir()]
     return sorted(found, key=_rank)
+
+
+def tracks(found: list[ResultSet]) -> dict[str, dict[str, ResultSet]]:
+    """Per track (``pixels``, ``state``) that has usable results, per experiment the result set
+    its ledger and its Table 1 read: the first usable one in ``find``'s order (the best pixel
+    preset; a full run before a restricted one)."""
+    out: dict[str, dict[str, ResultSet]] = {}
+    for rs in found:
+        if rs.usable:
+            out.setdefault(track_of(rs), {}).setdefault(rs.experiment, rs)
+    return {t: out[t] for t in TRACKS if t in out}

@@ -195,6 +195,10 @@ def test_report_from_fixture(built):
     assert html.index('id="claims"') < html.index('id="status"') < html.index('id="table1"')
     ledger = html.split('id="claims"')[1].split('id="status"')[0]
     assert "claims hold" in ledger and ">fails</span>" in ledger and ">holds</span>" in ledger
+    # one track: one ledger, no track headings, every claim with its interval column
+    assert ledger.count('class="results ledger"') == 1 and "Pixels (" not in html
+    assert "95 % interval" in ledger and "bootstrap of 2000 replicates" in ledger
+    assert ">inconclusive</span>" in ledger  # Cube: 72.5 [40.0, 95.0] against 95
     for word in ("RWM is above LeWM (CEM) on Cube, Reacher and TwoRoom", "pusht_expert",
                  "block 31 px", "Starts already solved", "state oracle", "Scaling"):
         assert word in html, word
@@ -217,6 +221,86 @@ def test_report_from_empty_runs_says_what_is_missing(tmp_path):
     for exp in EXPERIMENTS:
         assert f"harness run {exp}" in html
     assert 'id="table-published-table1"' in html and "95.44 ± 0.69" in html and "69.17" in html
+
+
+def _track_runs(root: Path) -> Path:
+    """A runs folder with the fixture's Table 1 as a quick and a smoke run (pixels) and a state
+    run: rwm, lewm, gcidm, the state oracle and the GC policy on the true state, no floors."""
+    import shutil
+
+    src = RUNS / "results" / "table1-smoke"
+    for name, preset in (("table1-quick", "quick"), ("table1-smoke", "smoke"),
+                         ("table1-state", "state")):
+        dst = root / "results" / name
+        shutil.copytree(src, dst)
+        meta = json.loads((dst / "meta.json").read_text())
+        df = pd.read_parquet(dst / "episodes.parquet").assign(preset=preset)
+        if preset == "state":
+            oracle = df[df.method == "oracle"]
+            gc = oracle.assign(method="oracle_gc", success=oracle["success"]
+                               & (oracle["episode"] % 3 > 0),
+                               cell=oracle["cell"].str.replace("-oracle-", "-oracle_gc-"))
+            df = pd.concat([df[df.method.isin(["rwm", "lewm", "gcidm", "oracle"])], gc],
+                           ignore_index=True)
+            meta["methods"] = ["rwm", "lewm", "gcidm", "oracle", "oracle_gc"]
+            meta["cells"] = {k: v for k, v in meta["cells"].items()
+                             if v["method"] in meta["methods"]}
+        df.to_parquet(dst / "episodes.parquet", index=False)
+        (dst / "meta.json").write_text(json.dumps({**meta, "preset": preset}))
+    return root
+
+
+def test_state_track_table1_has_its_ceilings_and_borrowed_floors():
+    from reports import tables
+
+    quick = _read("table1-smoke")
+    state = quick[quick.method.isin(["rwm", "lewm", "gcidm", "oracle"])]
+    state = pd.concat([state, state[state.method == "oracle"].assign(method="oracle_gc")])
+    spec = tables.table1_spec(state, floors=quick, floors_from="table1-quick")
+    titles = [b.title for b in spec.blocks]
+    assert "Ceilings: the true state as the latent, measured (all goals)" in titles
+    ceiling = next(b for b in spec.blocks if b.title.startswith("Ceilings"))
+    assert [r[:2] for r in ceiling.rows] == [["state oracle", "RWM plan + IDM on the true state"],
+                                             ["GC state oracle", "GC policy on the true state"]]
+    floors = next(b for b in spec.blocks if "floors" in b.title)
+    assert floors.title == ("Reference floors, measured in table1-quick (they use no "
+                            "observation) (all goals)")
+    assert [r[0] for r in floors.rows] == ["random actions", "no-op"]
+    own = next(b for b in tables.table1_spec(quick).blocks if "floors" in b.title)
+    assert floors.rows == own.rows  # the same numbers as in the pixel table
+    # rows with floors of their own keep them; no floors anywhere: no floor block
+    assert [b.title for b in tables.table1_spec(quick, floors=quick).blocks] == [
+        b.title for b in tables.table1_spec(quick).blocks]
+    assert not any("floors" in b.title for b in tables.table1_spec(state).blocks)
+
+
+def test_report_has_a_ledger_and_a_table1_per_track(tmp_path):
+    """A state-preset results folder beside pixel ones: two claims ledgers (the best pixel
+    preset's and the state one's) and Table 1 per track under its heading, each with its
+    oracle rows and floors."""
+    from reports.html import build
+
+    rep = build(_track_runs(tmp_path / "runs"), tmp_path / "out")
+    assert rep.errors == [] and "table1" in rep.present
+    html = rep.index.read_text()
+    ledger = html.split('id="claims"')[1].split('id="status"')[0]
+    assert ledger.count('class="results ledger"') == 2
+    assert ledger.index(">Pixels (quick)</h3>") < ledger.index(">State (state)</h3>")
+    assert 'id="ledger-pixels"' in ledger and 'id="ledger-state"' in ledger
+    assert "table1-quick (preset quick)" in ledger and "table1-state (preset state)" in ledger
+    assert ledger.count("claims hold") == 2 and "table1-smoke" not in ledger
+    part = html.split('<section class="part" id="table1">')[1].split("</section>")[0]
+    assert part.count('id="table-table1"') == 3
+    i, j, k = (part.index(x) for x in ("Pixels (quick): table1-quick", "State (state): "
+                                       "table1-state", ">table1-smoke <small>"))
+    assert i < j < k  # each track's Table 1, then the other runs
+    pixels, state = part[i:j], part[j:k]
+    assert "Ceiling: RWM&#x27;s planner and IDM on the true state" in pixels
+    assert "Reference floors, measured (all goals)" in pixels
+    assert "GC state oracle" in state and "GC policy on the true state" in state
+    assert "Ceilings: the true state as the latent" in state
+    assert "Reference floors, measured in table1-quick" in state
+    assert "GC state oracle" not in pixels
 
 
 def test_report_survives_a_corrupt_result(tmp_path):
