@@ -12,6 +12,9 @@ and, beyond gymnasium, the methods the pipeline needs:
 - ``set_goal(state)``: make ``state`` the goal; returns the goal image rendered from it;
 - ``is_success()``: the env's success test against the current goal (checked every step);
 - ``goal_distance()``: a scalar distance to the goal in the env's own units (for results);
+- ``success_parts()``: the current error of each part of the success test (``SUCCESS_PARTS``
+  names the parts and their tolerances, ``SUCCESS_RULE`` those the test is made of), so results
+  can say which part of the test an episode misses;
 - ``is_hard_goal(start_state, goal_state)``: whether reaching the goal needs the object (or the
   other room, or a real joint move), so tables can report SR on hard goals;
 - ``noop_action()``: the action that holds still.
@@ -57,6 +60,20 @@ class GoalEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
     spec_info: EnvSpec
 
+    SUCCESS_PARTS: dict[str, float] = {}
+    """Part name -> tolerance, in the env's units: the parts of the success test and the threshold
+    of each. A name is a short snake_case identifier (result columns are ``err_<part>`` and
+    ``err0_<part>``). A part of ``SUCCESS_RULE`` is one term of the test; any other part is
+    informative (a finer breakdown of a rule part, e.g. PushT's agent-only and block-only
+    position errors inside its joint position term), reported with the tolerance of the term it
+    breaks down."""
+    SUCCESS_RULE: tuple[str, ...] = ()
+    """The parts the success test is made of: ``is_success()`` holds iff every one of them is
+    within its tolerance (see ``part_within``)."""
+    SUCCESS_INCLUSIVE: bool = False
+    """How a part's error compares with its tolerance in the env's own test: ``err <= tol`` when
+    True (Cube, OGBench's test), ``err < tol`` when False."""
+
     def __init__(self, resolution: int = 64, render_mode: str | None = "rgb_array"):
         self.resolution = int(resolution)
         self.render_mode = render_mode
@@ -97,6 +114,12 @@ class GoalEnv(gym.Env):
     def is_hard_goal(self, start_state: Array, goal_state: Array) -> bool:
         raise NotImplementedError
 
+    def success_parts(self) -> dict[str, float]:
+        """The current error of every part of ``SUCCESS_PARTS`` against the current goal, in the
+        env's units, computed as ``is_success`` computes it (NaN for every part without a goal).
+        """
+        raise NotImplementedError
+
     def noop_action(self) -> Array:
         return np.zeros(self.action_space.shape, np.float32)
 
@@ -130,6 +153,31 @@ class GoalEnv(gym.Env):
         finally:
             self._goal_state = keep_goal
             self.set_state(keep_state)
+
+    def parts_between(self, state: Array, goal_state: Array) -> dict[str, float]:
+        """``success_parts()`` of ``state`` against the goal ``goal_state``, without rendering
+        (the current state and goal are restored)."""
+        keep_state, keep_goal = self.get_state(), self._goal_state
+        try:
+            self.set_state(np.asarray(state, np.float64))
+            self._goal_state = np.asarray(goal_state, np.float64)
+            return self.success_parts()
+        finally:
+            self._goal_state = keep_goal
+            self.set_state(keep_state)
+
+    @classmethod
+    def part_within(cls, part: str, error: float) -> bool:
+        """Whether ``error`` of ``part`` is within the part's tolerance, compared as the env's
+        success test compares (``SUCCESS_INCLUSIVE``); NaN is never within."""
+        tol = cls.SUCCESS_PARTS[part]
+        return bool(error <= tol) if cls.SUCCESS_INCLUSIVE else bool(error < tol)
+
+    @classmethod
+    def rule_holds(cls, parts: dict[str, float]) -> bool:
+        """Whether errors ``parts`` (as ``success_parts`` returns them) pass the success test:
+        every part of ``SUCCESS_RULE`` within its tolerance."""
+        return all(cls.part_within(p, parts[p]) for p in cls.SUCCESS_RULE)
 
     @property
     def goal_state(self) -> Array | None:

@@ -117,6 +117,11 @@ class Cube(GoalEnv):
         max_episode_steps=200,
     )
 
+    SUCCESS_PARTS = {"cube": SUCCESS_TOL}
+    """``cube``: distance (m) of the cube to its goal position, ``<= 0.04`` (OGBench's test)."""
+    SUCCESS_RULE = ("cube",)
+    SUCCESS_INCLUSIVE = True
+
     def __init__(self, resolution: int = 64, render_mode: str | None = "rgb_array",
                  supersample: int = 1):
         self.action_space = gym.spaces.Box(-1.0, 1.0, (5,), np.float32)
@@ -201,6 +206,9 @@ class Cube(GoalEnv):
 
     def is_success(self) -> bool:
         return self._goal_state is not None and self.goal_distance() <= SUCCESS_TOL
+
+    def success_parts(self) -> dict[str, float]:
+        return {"cube": self.goal_distance()}
 
     def is_hard_goal(self, start_state: Array, goal_state: Array) -> bool:
         """The cube itself must move: start and goal cube positions differ by more than 4 cm."""

@@ -177,6 +177,13 @@ class PushT(GoalEnv):
         probe_angles=(4,),
     )
 
+    SUCCESS_PARTS = {"pos": POS_TOL, "agent": POS_TOL, "block": POS_TOL, "angle": ANGLE_TOL}
+    """``pos``: ``norm(goal[:4] - cur[:4])`` (px), agent and block position jointly, the test's
+    position term; ``angle``: the block angle error (rad, wrapped to [0, pi]); informative:
+    ``agent`` and ``block``, the agent-only and block-only position errors (px), shown against
+    the joint term's 20 px (either over 20 px fails ``pos``; both under it need not pass it)."""
+    SUCCESS_RULE = ("pos", "angle")
+
     def __init__(
         self,
         resolution: int = 64,
@@ -297,6 +304,17 @@ class PushT(GoalEnv):
             return False
         pos_ok = np.linalg.norm(g[:4] - s[:4]) < POS_TOL
         return bool(pos_ok and angle_error(g[4], s[4]) < ANGLE_TOL)
+
+    def success_parts(self) -> dict[str, float]:
+        g, s = self._goal_state, self._state
+        if g is None:
+            return dict.fromkeys(self.SUCCESS_PARTS, float("nan"))
+        return {
+            "pos": float(np.linalg.norm(g[:4] - s[:4])),
+            "agent": float(np.linalg.norm(g[:2] - s[:2])),
+            "block": float(np.linalg.norm(g[2:4] - s[2:4])),
+            "angle": float(angle_error(g[4], s[4])),
+        }
 
     def goal_distance(self) -> float:
         """``norm(goal[:4] - cur[:4])`` in px (agent xy and block xy)."""

@@ -92,6 +92,12 @@ class Reacher(GoalEnv):
         probe_angles=(0, 1),
     )
 
+    SUCCESS_PARTS = {"shoulder": QPOS_TOL, "wrist": QPOS_TOL, "max_joint": QPOS_TOL}
+    """``shoulder``, ``wrist``: the absolute wrapped error (rad) of each joint, the test's terms
+    (each ``< 0.05``); informative: ``max_joint``, the larger of the two (``goal_distance``),
+    within the tolerance iff both joints are."""
+    SUCCESS_RULE = JOINTS
+
     def __init__(self, resolution: int = 64, render_mode: str | None = "rgb_array",
                  supersample: int = 1):
         self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
@@ -147,6 +153,14 @@ class Reacher(GoalEnv):
 
     def is_success(self) -> bool:
         return self._goal_state is not None and bool(np.all(np.abs(self.joint_error()) < QPOS_TOL))
+
+    def success_parts(self) -> dict[str, float]:
+        if self._goal_state is None:
+            return dict.fromkeys(self.SUCCESS_PARTS, float("nan"))
+        err = np.abs(self.joint_error())
+        parts = {name: float(e) for name, e in zip(JOINTS, err)}
+        parts["max_joint"] = float(np.max(err))
+        return parts
 
     def is_hard_goal(self, start_state: Array, goal_state: Array) -> bool:
         """Some joint must move by more than the tolerance."""

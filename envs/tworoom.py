@@ -82,6 +82,10 @@ class TwoRoom(GoalEnv):
         max_episode_steps=200,
     )
 
+    SUCCESS_PARTS = {"dist": SUCCESS_RADIUS}
+    """``dist``: distance (px) from the agent to the goal position, ``< 16``."""
+    SUCCESS_RULE = ("dist",)
+
     def __init__(
         self,
         resolution: int = 64,
@@ -191,6 +195,9 @@ class TwoRoom(GoalEnv):
         if self._goal_state is None:
             return float("nan")
         return float(np.linalg.norm(self._goal_state[:2] - self._pos))
+
+    def success_parts(self) -> dict[str, float]:
+        return {"dist": self.goal_distance()}
 
     def is_hard_goal(self, start_state: Array, goal_state: Array) -> bool:
         """True when the goal lies in the other room than the start."""

@@ -178,3 +178,31 @@ def test_oracle_is_deterministic_under_rng(env):
             env._apply_action(acts[-1])
         runs.append(np.stack(acts))
     assert np.array_equal(runs[0], runs[1])
+
+
+def test_success_parts_match_the_success_test(env):
+    """is_success() holds iff the cube is within 0.04 m of its goal position (inclusive, as
+    OGBench's test), on 300 pairs of states of a random rollout and goals with the cube moved about 4 cm."""
+    assert env.SUCCESS_PARTS == {"cube": SUCCESS_TOL} and env.SUCCESS_RULE == ("cube",)
+    assert env.SUCCESS_INCLUSIVE
+    rng = np.random.default_rng(0)
+    states = []
+    env.reset(seed=0)  # one reset (~1 s): the pairs vary by the rollout and the goals
+    for a in _actions(30, 0):
+        env._apply_action(a)
+        states.append(env.get_state())
+    n_ok = 0
+    for i in range(300):
+        s = states[i % len(states)]
+        g = _with_cube_at(env, s, env.cube_pos(s) + rng.normal(0.0, 0.025, 3))
+        parts = env.parts_between(s, g)
+        ok = env.success_between(s, g)
+        assert list(parts) == ["cube"]
+        assert ok == env.rule_holds(parts) == (parts["cube"] <= SUCCESS_TOL)
+        n_ok += ok
+    assert 30 <= n_ok <= 270, n_ok
+    g = _with_cube_at(env, states[0], env.cube_pos(states[0]) + [SUCCESS_TOL, 0.0, 0.0])
+    env.reset(options={"state": states[0], "goal_state": g})
+    assert env.success_parts() == {"cube": env.goal_distance()}
+    assert env.is_success() == env.rule_holds(env.success_parts())
+    assert env.part_within("cube", SUCCESS_TOL) and not env.part_within("cube", SUCCESS_TOL + 1e-9)

@@ -321,3 +321,62 @@ def test_expert_pushes_the_block_toward_its_targets_with_anchor_sized_actions():
     assert stats["mean_disp_px_25"] > 10.0 and stats["mean_rot_rad_25"] > 0.15, stats
     # purposeful: on average the pose error to a target at least halves during its phase
     assert np.mean(progress) < 0.5, progress
+
+
+def _parts_pairs(env: PushT, n: int, seed: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(state, goal) pairs: states of short random rollouts from sampled starts, goals each a
+    state perturbed by about the tolerances (so every part is in and out often) or a sampled one."""
+    rng = np.random.default_rng(seed)
+    states = []
+    for k in range(5):
+        env.reset(seed=seed + k)
+        for _ in range(12):
+            env.advance(rng.uniform(-1, 1, 2))
+            states.append(env.get_state())
+    pairs = []
+    for i in range(n):
+        s = states[i % len(states)]
+        g = s.copy()
+        if i % 10 == 0:
+            g = env._sample_pose(rng)
+        else:
+            g[:4] += rng.normal(0.0, 10.0, 4)
+            g[4] = (g[4] + rng.normal(0.0, 0.35)) % (2 * np.pi)
+        pairs.append((s, g))
+    return pairs
+
+
+def test_success_parts_match_the_success_test():
+    """is_success() holds iff every rule part is within its tolerance, on 400 states and goals;
+    the informative parts are the agent-only and block-only position errors."""
+    env = PushT(resolution=R)
+    assert set(env.SUCCESS_RULE) <= set(env.SUCCESS_PARTS)
+    assert env.SUCCESS_PARTS == {"pos": 20.0, "agent": 20.0, "block": 20.0, "angle": ANGLE_TOL}
+    assert env.SUCCESS_RULE == ("pos", "angle") and not env.SUCCESS_INCLUSIVE
+    seen = {"ok": 0, "pos_only": 0, "angle_only": 0}
+    for s, g in _parts_pairs(env, 400, 0):
+        parts = env.parts_between(s, g)
+        assert list(parts) == list(env.SUCCESS_PARTS)
+        ok = env.success_between(s, g)
+        assert ok == env.rule_holds(parts) == (parts["pos"] < 20.0 and parts["angle"] < ANGLE_TOL)
+        assert parts["pos"] == pytest.approx(np.hypot(parts["agent"], parts["block"]))
+        assert parts["angle"] == pytest.approx(angle_error(g[4], s[4]))
+        seen["ok"] += ok
+        seen["pos_only"] += (not env.part_within("pos", parts["pos"])
+                             and env.part_within("angle", parts["angle"]))
+        seen["angle_only"] += (env.part_within("pos", parts["pos"])
+                               and not env.part_within("angle", parts["angle"]))
+    assert min(seen.values()) >= 20, seen  # each outcome occurs often: the test discriminates
+    # the same on the env's own state and goal, after a reset with options
+    for s, g in _parts_pairs(env, 20, 1):
+        env.reset(options={"state": s, "goal_state": g})
+        parts = env.success_parts()
+        assert env.is_success() == env.rule_holds(parts)
+        assert parts["pos"] == env.goal_distance()
+
+
+def test_success_parts_without_goal_are_nan():
+    env = PushT(resolution=R)
+    assert env.goal_state is None
+    assert all(np.isnan(v) for v in env.success_parts().values())
+    assert not env.rule_holds(env.success_parts())

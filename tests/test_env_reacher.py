@@ -200,3 +200,38 @@ def test_supersampled_frames_are_block_means_of_a_larger_render():
     assert len(np.unique(got.reshape(-1, 3), axis=0)) > len(np.unique(plain.render().reshape(-1, 3), axis=0))
     for e in (big, small, plain):
         e.close()
+
+
+def test_success_parts_match_the_success_test(env):
+    """is_success() holds iff both joints are within 0.05 rad (the rule parts; ``max_joint`` is
+    informative), on 400 states of random rollouts and goals near them, some a full turn away."""
+    assert env.SUCCESS_PARTS == {"shoulder": QPOS_TOL, "wrist": QPOS_TOL, "max_joint": QPOS_TOL}
+    assert env.SUCCESS_RULE == ("shoulder", "wrist") and not env.SUCCESS_INCLUSIVE
+    rng = np.random.default_rng(0)
+    states = []
+    for k in range(4):
+        env.reset(seed=k)
+        for a in _actions(25, k):
+            env.advance(a)
+            states.append(env.get_state())
+    seen = {"ok": 0, "shoulder_only": 0, "wrist_only": 0}
+    for i in range(400):
+        s = states[i % len(states)]
+        g = s.copy()
+        g[:2] += rng.normal(0.0, 0.05, 2) + 2 * np.pi * rng.integers(-1, 2, 2) * (i % 4 == 0)
+        g[2:] = 0.0
+        parts = env.parts_between(s, g)
+        ok = env.success_between(s, g)
+        assert list(parts) == list(env.SUCCESS_PARTS)
+        assert ok == env.rule_holds(parts) == (parts["max_joint"] < QPOS_TOL)
+        assert parts["max_joint"] == max(parts["shoulder"], parts["wrist"])
+        seen["ok"] += ok
+        inside = {j: env.part_within(j, parts[j]) for j in ("shoulder", "wrist")}
+        seen["shoulder_only"] += not inside["shoulder"] and inside["wrist"]
+        seen["wrist_only"] += inside["shoulder"] and not inside["wrist"]
+    assert min(seen.values()) >= 20, seen
+    env.reset(options={"state": states[5], "goal_state": states[5] + [0.03, -0.2, 0, 0]})
+    parts = env.success_parts()
+    assert parts["max_joint"] == pytest.approx(env.goal_distance())
+    assert parts["wrist"] == pytest.approx(0.2) and parts["shoulder"] == pytest.approx(0.03)
+    assert env.is_success() is env.rule_holds(parts) is False

@@ -170,3 +170,28 @@ def test_policy_actions_in_box_and_crosses_only_through_the_door():
                 crossings += 1
                 assert env.in_door(after[1])
     assert crossings >= 3
+
+
+def test_success_parts_match_the_success_test():
+    """is_success() holds iff the distance part is within 16 px, on 400 states and goals from
+    random rollouts (goals near and far)."""
+    env = TwoRoom(resolution=R)
+    assert env.SUCCESS_PARTS == {"dist": SUCCESS_RADIUS} and env.SUCCESS_RULE == ("dist",)
+    assert not env.SUCCESS_INCLUSIVE
+    rng = np.random.default_rng(0)
+    states = []
+    for k in range(4):
+        states += _rollout(env, k, 25)[0]
+    n_ok = 0
+    for i in range(400):
+        s = states[i % len(states)]
+        g = env.sample_free_position(rng) if i % 10 == 0 else s + rng.normal(0.0, 12.0, 2)
+        parts = env.parts_between(s, g)
+        ok = env.success_between(s, g)
+        assert list(parts) == ["dist"]
+        assert ok == env.rule_holds(parts) == (parts["dist"] < SUCCESS_RADIUS)
+        n_ok += ok
+    assert 40 <= n_ok <= 360, n_ok
+    env.reset(options={"state": states[3], "goal_state": states[9]})
+    assert env.success_parts() == {"dist": env.goal_distance()}
+    assert env.is_success() == env.rule_holds(env.success_parts())
