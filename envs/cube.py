@@ -223,7 +223,13 @@ class Cube(GoalEnv):
         with uniform yaw, all velocities zero. The gripper keeps its reset (open) configuration.
         """
         ogb = self._ogb
-        ogb.reset(seed=int(self.np_random.integers(2**31 - 1)))
+        ob_type = ogb._ob_type
+        if not self.draw:  # OGBench's reset renders its pixel observation: not when drawing is off
+            ogb._ob_type = "states"
+        try:
+            ogb.reset(seed=int(self.np_random.integers(2**31 - 1)))
+        finally:
+            ogb._ob_type = ob_type
         mujoco.mj_forward(self.model, self.data)
         start = self.get_state()
         ogb.initialize_arm()

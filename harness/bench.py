@@ -14,15 +14,17 @@ from rich.table import Table
 console = Console()
 
 
-def _rollout_rate(args: tuple[str, int, int]) -> float:
-    """Env steps/s of the data policy with rendering, in this process."""
+def _rollout_rate(args: tuple) -> float:
+    """Env steps/s of the data policy, with or without rendering, in this process (episodes of
+    200 steps, as the presets collect)."""
     import os
 
     os.environ.setdefault("MUJOCO_GL", "egl")
     from envs import make_env, make_policy
 
-    name, steps, resolution = args
+    name, steps, resolution, render = args
     env = make_env(name, resolution=resolution)
+    env.draw = render
     policy = make_policy(name)
     rng = np.random.default_rng(0)
     env.reset(seed=0)
@@ -39,27 +41,37 @@ def _rollout_rate(args: tuple[str, int, int]) -> float:
     return steps / dt
 
 
-def bench_collect(envs=None, steps: int = 400, resolution: int = 64, workers: int = 2) -> list:
+def bench_collect(envs=None, steps: int = 400, resolution: int = 64, workers: int = 2,
+                  render: str = "both") -> list:
+    """Collection throughput per env: the data policy's env steps/s in one process and in
+    ``workers`` processes at once, rendered at ``resolution`` and render-free (physics and
+    policy only, ``data.render=false``), as ``render`` says (both, on, off)."""
     from envs import ENVS
 
     names = envs or list(ENVS)
+    modes = {"both": (False, True), "on": (True,), "off": (False,)}[render]
     rows = []
     ctx = get_context("spawn")
     for name in names:
-        n = steps if name != "cube" else max(40, steps // 10)
-        with ProcessPoolExecutor(1, mp_context=ctx) as pool:
-            one = pool.submit(_rollout_rate, (name, n, resolution)).result()
-        with ProcessPoolExecutor(workers, mp_context=ctx) as pool:
-            t0 = time.perf_counter()
-            rates = list(pool.map(_rollout_rate, [(name, n, resolution)] * workers))
-            wall = time.perf_counter() - t0
-        several = sum(rates)
-        rows.append((name, one, several, several / one, wall))
-    t = Table(title=f"collection throughput, env steps/s with rendering at {resolution} px")
-    for c in ("env", "1 process", f"{workers} processes", "speed-up", "wall s"):
+        for draw in modes:
+            n = steps if name != "cube" or not draw else max(40, steps // 10)
+            if not draw:
+                n = steps * (2 if name == "cube" else 10)  # physics alone is fast: longer runs
+            with ProcessPoolExecutor(1, mp_context=ctx) as pool:
+                one = pool.submit(_rollout_rate, (name, n, resolution, draw)).result()
+            with ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+                t0 = time.perf_counter()
+                rates = list(pool.map(_rollout_rate, [(name, n, resolution, draw)] * workers))
+                wall = time.perf_counter() - t0
+            several = sum(rates)
+            rows.append((name, "rendered" if draw else "render-free", one, several,
+                         several / one, wall))
+    t = Table(title=f"collection throughput: the data policy's env steps/s (rendered at "
+                    f"{resolution} px, or render-free)")
+    for c in ("env", "frames", "1 process", f"{workers} processes", "speed-up", "wall s"):
         t.add_column(c)
-    for name, one, several, ratio, wall in rows:
-        t.add_row(name, f"{one:.1f}", f"{several:.1f}", f"{ratio:.2f}x", f"{wall:.1f}")
+    for name, kind, one, several, ratio, wall in rows:
+        t.add_row(name, kind, f"{one:.1f}", f"{several:.1f}", f"{ratio:.2f}x", f"{wall:.1f}")
     console.print(t)
     return rows
 

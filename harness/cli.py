@@ -434,8 +434,12 @@ def report_cmd(runs: RunsOpt = None, out: Annotated[Path | None, typer.Option(
 @bench_app.command("collect")
 @guarded
 def bench_collect(env: Annotated[list[str] | None, typer.Option("--env")] = None,
-                  steps: int = 400, resolution: int = 64, workers: int = 2):
-    """Env steps/s with rendering, per env, with one process and with several."""
+                  steps: int = 400, resolution: int = 64, workers: int = 2,
+                  render: Annotated[str, typer.Option(
+                      "--render", help="both, on (rendered at --resolution) or off "
+                      "(render-free: physics and policy only)")] = "both"):
+    """Env steps/s of the data policy, per env, with one process and with several, rendered
+    and render-free."""
     from envs import env_name
     from harness.bench import bench_collect as run
 
@@ -446,7 +450,9 @@ def bench_collect(env: Annotated[list[str] | None, typer.Option("--env")] = None
         raise UsageError(str(e)) from None
     if resolution < 16:
         raise UsageError(f"--resolution must be >= 16, got {resolution}")
-    run(envs=env, steps=steps, resolution=resolution, workers=workers)
+    if render not in ("both", "on", "off"):
+        raise UsageError(f"--render must be both, on or off, got {render!r}")
+    run(envs=env, steps=steps, resolution=resolution, workers=workers, render=render)
 
 
 @bench_app.command("train")

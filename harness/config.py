@@ -181,11 +181,12 @@ def _preset_sections(preset: str, env: str) -> dict[str, dict[str, Any]]:
     raise ConfigError(f"unknown preset {preset!r}; choose from {', '.join(PRESETS)}")
 
 
-STATE_EPISODES: dict[str, int] = {"pusht": 5000, "tworoom": 10000, "cube": 2000,
+STATE_EPISODES: dict[str, int] = {"pusht": 2000, "tworoom": 10000, "cube": 2000,
                                   "reacher": 10000}
 """The state preset's episodes per env: the anchors' 10,000 where the env's physics collects
-them in minutes on 2 cores (TwoRoom, Reacher); PushT's physics and expert (about 600 env
-steps/s per process) and Cube's (about 150) allow 5,000 and 2,000 within the hour."""
+them in minutes on 2 cores (TwoRoom about 8,000 env steps/s per process render-free, Reacher
+4,300); PushT (730: pymunk and the expert) and Cube (236: OGBench's MuJoCo step, 3 ms) take
+2,000 (10x the pixel default), which alone costs Cube about 20 minutes on 2 cores."""
 
 
 def _state_sections(preset: str, env: str) -> dict[str, dict[str, Any]]:
@@ -195,11 +196,15 @@ def _state_sections(preset: str, env: str) -> dict[str, dict[str, Any]]:
     smoke = preset == "state_smoke"
     data = dict(episodes=STATE_EPISODES[env], episode_steps=100 if env == "tworoom" else 200,
                 render=False, workers=2, episodes_per_shard=100)
-    train = dict(max_steps=10000, batch_size=128, val_every=1000, val_batches=20,
+    train = dict(max_steps=5000, batch_size=128, val_every=1000, val_batches=20,
                  num_workers=0, precision="32-true", lr=5e-4 if env != "reacher" else 3e-4)
     ev = dict(episodes=100, eval_seeds=(0, 1, 42), train_seeds=PAPER_TRAIN_SEEDS, num_envs=20)
-    model = dict(encoder="mlp", latent_dim=32, mlp_hidden=256, mlp_layers=2)
-    out = {"data": data, "model": model, "train": train, "eval": ev, "probe": dict(epochs=3)}
+    model = dict(encoder="mlp", latent_dim=32, mlp_hidden=128, mlp_layers=2)
+    out = {"data": data, "model": model, "train": train, "eval": ev, "probe": dict(epochs=3),
+           # LeWM's step is the state track's dearest (0.40 s with SIGReg's 1024 directions,
+           # 0.10 s with 64, on one core; RWM's 0.04): 64 directions; and CEM 300 x 10 as the
+           # quick preset (300 x 30 costs 3.4 s of planning per episode here)
+           "lewm": dict(sigreg_dirs=64), "plan": dict(cem_iters=10)}
     if smoke:
         data.update(episodes=6, episode_steps=60, workers=1, episodes_per_shard=3)
         model.update(latent_dim=8, mlp_hidden=32)

@@ -45,6 +45,8 @@ class EpisodeResult:
     wall_s: float
     plan_s: float = 0.0  # of wall_s, the time inside the planner (its share of the batch's calls)
     frames: list | None = None  # (H, W, 3) frames at replans, for strips
+    parts: dict | None = None  # part of the success rule -> its error at the end (success or budget)
+    parts0: dict | None = None  # the same at the start, before any action
 
 
 def run_episodes(env_name: str, planner, starts: np.ndarray, goals: np.ndarray, *,
@@ -77,10 +79,12 @@ def run_episodes(env_name: str, planner, starts: np.ndarray, goals: np.ndarray, 
         def image(j: int, drawn=drawn, blank=blank) -> np.ndarray:
             return envs[j].render().copy() if drawn[j] else blank
 
+        parts0 = []
         for j, (env, i) in enumerate(zip(envs, idx)):
             env.draw = drawn[j]
             env.reset(options={"state": starts[i], "goal_state": goals[i]})
             goal_imgs.append(env.goal_image.copy())
+            parts0.append(env.success_parts())
         goal_imgs = np.stack(goal_imgs)
         frames = [{0: image(j)} for j in range(n)]  # env step -> frame
         probes = [{0: env.probe_state().copy()} for env in envs[:n]]  # env step -> probe state
@@ -150,7 +154,7 @@ def run_episodes(env_name: str, planner, starts: np.ndarray, goals: np.ndarray, 
                 keep = [frames[j][s] for s in sorted(frames[j])][:10] + [goal_imgs[j]]
             results.append(EpisodeResult(bool(success[j]), int(first[j]),
                                          float(env.goal_distance()), hard, wall, plan_s,
-                                         keep))
+                                         keep, env.success_parts(), parts0[j]))
         if progress:
             progress(len(results))
     for env in envs:

@@ -59,6 +59,52 @@ class Job:
         return f"{self.kind} {self.cfg.env} {self.method} s{self.seed}"
 
 
+STEP_S = {  # seconds per env step of collection, per process (harness bench collect, 64 px)
+    ("pusht", True): 1 / 400, ("pusht", False): 1 / 730,
+    ("tworoom", True): 1 / 2000, ("tworoom", False): 1 / 8000,
+    ("cube", True): 1 / 17, ("cube", False): 1 / 236,
+    ("reacher", True): 1 / 300, ("reacher", False): 1 / 4300,
+}
+"""Rough costs, used only to order the ready jobs (the longest chain first): not a promise."""
+
+
+def estimated_s(job: Job) -> float:
+    """A rough estimate of a job's seconds on one core, from its config (for ordering only)."""
+    c = job.cfg
+    step = STEP_S.get((c.env, c.data.render), 1 / 1000)
+    if job.kind == "collect":
+        rendered = 1 / c.data.render_every if c.data.render else 0.0
+        cost = STEP_S.get((c.env, False), 1 / 1000) + rendered * (step - STEP_S.get(
+            (c.env, False), 0))
+        return c.data.episodes * c.data.episode_steps * cost / max(1, c.data.workers)
+    if job.kind == "train":
+        per = 0.04 if c.model.encoder == "mlp" or job.method.startswith("oracle") else 0.4
+        steps = c.train.max_steps if c.train.epochs == 0 else 100 * c.train.epochs
+        return steps * per * c.train.batch_size / 128
+    if job.kind == "eval":
+        return len(c.eval.eval_seeds) * c.eval.episodes * c.eval.budget * step
+    return 60.0
+
+
+def chain_first(jobs: list[Job]) -> list[Job]:
+    """``jobs`` ordered by the estimated length of the chain each one starts (itself and the
+    longest path of jobs after it), longest first: Cube's long collection starts before the
+    short chains, so it does not end the run alone."""
+    after: dict[Path, list[Job]] = {}
+    for j in jobs:
+        for d in j.deps:
+            after.setdefault(d, []).append(j)
+    memo: dict[Path, float] = {}
+
+    def chain(j: Job) -> float:
+        if j.folder not in memo:
+            memo[j.folder] = estimated_s(j) + max((chain(k) for k in after.get(j.folder, ())),
+                                                  default=0.0)
+        return memo[j.folder]
+
+    return sorted(jobs, key=lambda j: -chain(j))
+
+
 def cell_jobs(cfg: Config, method: str, seed: int, runs: Path, final: str) -> list[Job]:
     """The jobs that build one cell's ``final`` artifact (collect, train, eval or probe) and its
     inputs, in dependency order. A reference row (random, noop) needs only the dataset."""
@@ -332,7 +378,7 @@ def run_jobs(jobs: list[Job], runs: Path, workers: int = 0, title: str = "jobs"
     Raises :class:`Fatal` (the run stops) for a damaged input, a full disk or a bad config."""
     jobs = merge(jobs)
     preflight(jobs)
-    todo = [j for j in jobs if not is_done(j.kind, j.folder)]
+    todo = chain_first([j for j in jobs if not is_done(j.kind, j.folder)])
     done = {j.folder for j in jobs} - {j.folder for j in todo}
     failed: dict[Path, str] = {}
     labels = {j.folder: j.label() for j in jobs}

@@ -181,7 +181,11 @@ def evaluate(cfg: Config, method: str, seed: int, runs: Path) -> Path:
                 "wall_s": [r.wall_s for r in res], "plan_s": [r.plan_s for r in res],
                 "preset": cfg.preset, "h": cfg.plan.h,
                 "goal_offset": ev.goal_offset, "budget": ev.budget,
-                "start_split": ev.start_split, **prov,
+                "start_split": ev.start_split,
+                # why an episode fails: each part of the success rule at the end and the start
+                **{f"err_{k}": [r.parts[k] for r in res] for k in (res[0].parts or {})},
+                **{f"err0_{k}": [r.parts0[k] for r in res] for k in (res[0].parts0 or {})},
+                **prov,
             })
             write_parquet(df, part)
             parts.append(df)
