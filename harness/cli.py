@@ -284,7 +284,8 @@ def probe_cmd(env: EnvOpt, method: Annotated[str, typer.Option(
 @app.command("run")
 @guarded
 def run_cmd(experiment: Annotated[str, typer.Argument(help="table1, table3, closeloop, "
-                                                      "probes or table2.")],
+                                                      "probes, scaling, scaling_data (the "
+                                                      "state track) or table2.")],
             preset: PresetOpt = DEFAULT_PRESET, env: EnvsOpt = None,
             method: Annotated[list[str] | None, typer.Option("--method", help="Restrict to "
                                                              "these methods.")] = None,

@@ -52,6 +52,9 @@ H_VALUES: tuple[int, ...] = (5, 10, 15, 20, 25)
 SCALING_STEPS: tuple[int, ...] = (400, 800, 1600, 3200)
 """Training budgets (``train.max_steps``) of the scaling experiment."""
 
+SCALING_EPISODES: tuple[int, ...] = (500, 2000, 10000)
+"""Dataset sizes (``data.episodes``) of the data-scaling experiment (the state track)."""
+
 ABLATION_SEED = 3072
 """The paper's training seed for every ablation (Table 3, closed-loop interval, probes)."""
 
@@ -101,6 +104,8 @@ class Experiment:
     tags: dict[str, tuple[str, ...]] = field(default_factory=lambda: {"": ()})
     """Tag -> the config overrides of its cells ("" : none)."""
     seeds: SeedRule = all_train_seeds
+    state_only: bool = False
+    """Only on the state track (``model.encoder=mlp``): its datasets are too large to render."""
 
     @property
     def rows_file(self) -> str:
@@ -123,6 +128,11 @@ EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
                "several budgets on the same data", methods=("rwm", "oracle"),
                envs=("pusht", "reacher"),
                tags={f"steps{n}": (f"train.max_steps={n}",) for n in SCALING_STEPS}),
+    Experiment("scaling_data", "Does data close the gap? RWM and the state oracle trained with "
+               "the same step budget on 500, 2,000 and 10,000 episodes (the state track: "
+               "render-free data)", methods=("rwm", "oracle"), envs=("pusht", "tworoom"),
+               tags={f"episodes{n}": (f"data.episodes={n}",) for n in SCALING_EPISODES},
+               state_only=True),
 )}
 """``harness run NAME`` runs ``EXPERIMENTS[NAME]``."""
 
@@ -198,6 +208,10 @@ def plan(name: str, *, preset: str, runs: Path, envs: list[str] | None = None,
         base = apply_overrides(make_config(preset, e), overrides)
         for tag, extra in spec.tags.items():
             cfgs[(e, tag)] = apply_overrides(base, list(extra))
+    if spec.state_only and any(c.model.encoder != "mlp" for c in cfgs.values()):
+        raise ConfigError(f"{name} collects up to {max(SCALING_EPISODES)} episodes per env: run "
+                          "it on the state track (--preset state, or --set model.encoder=mlp "
+                          "--set data.render=false)")
     seeds = spec.seeds(next(iter(cfgs.values())), explicit)
     cells, jobs = [], []
     for (e, tag), cfg in cfgs.items():

@@ -189,14 +189,15 @@ def closeloop_figure(df: pd.DataFrame | None, out: Path,
 
 
 def scaling_figure(df: pd.DataFrame | None, out: Path, models: dict | None = None,
-                   name: str = "scaling.png") -> Path | None:
-    """SR against training steps per env (RWM solid, the state oracle dashed, the paper's RWM
-    value dotted) and, below, RWM's validation action R^2 (encoded / constructed)."""
-    if df is None or not len(df) or "max_steps" not in df:
+                   name: str = "scaling.png", axis: str = "max_steps") -> Path | None:
+    """SR against training steps (``axis="max_steps"``) or episodes of data (``"episodes"``)
+    per env (RWM solid, the state oracle dashed, the paper's RWM value dotted) and, below, RWM's
+    validation action R^2 (encoded / constructed)."""
+    if df is None or not len(df) or axis not in df:
         return None
     models = models or {}
     envs = envs_in(df)
-    long = sr_table(df, keys=("env", "method", "max_steps"), macro_over="none")
+    long = sr_table(df, keys=("env", "method", axis), macro_over="none")
     paper = next((r for r in pub.TABLE1 if r.key == "rwm"), None)
     fig = Figure(figsize=(3.4 * len(envs), 5.2))
     axes = fig.subplots(2, len(envs), squeeze=False, sharex="col",
@@ -204,9 +205,9 @@ def scaling_figure(df: pd.DataFrame | None, out: Path, models: dict | None = Non
     for k, e in enumerate(envs):
         ax, ax2 = axes[0][k], axes[1][k]
         for m, ls in (("rwm", "-"), ("oracle", "--")):
-            s = long[(long["env"] == e) & (long["method"] == m)].sort_values("max_steps")
+            s = long[(long["env"] == e) & (long["method"] == m)].sort_values(axis)
             if len(s):
-                ax.plot(s["max_steps"].astype(int), s["mean"].astype(float), ls, marker="o",
+                ax.plot(s[axis].astype(int), s["mean"].astype(float), ls, marker="o",
                         color=COLORS[m], label=method_label(m))
         pv = paper.values.get(e) if paper else None
         if pv is not None:
@@ -220,12 +221,13 @@ def scaling_figure(df: pd.DataFrame | None, out: Path, models: dict | None = Non
             if steps:
                 ax2.plot(steps, ys, ls, marker=".", color=COLORS["rwm"],
                          label="RWM R² " + key.split("_")[-1])
-        ax2.set_xlabel("training steps")
+        ax2.set_xlabel("training steps" if axis == "max_steps" else "episodes of data")
         _style(ax2, "val action R²" if k == 0 else "", (0, 1))
         if k == 0:
             ax.legend(frameon=False, fontsize=7, loc="lower right")
             ax2.legend(frameon=False, fontsize=7, loc="upper left")
-    fig.suptitle("Does compute close the gap?", fontsize=11)
+    fig.suptitle("Does compute close the gap?" if axis == "max_steps" else
+                 "Does data close the gap?", fontsize=11)
     return _save(fig, out / name)
 
 

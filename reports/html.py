@@ -21,16 +21,17 @@ import pandas as pd
 from jinja2 import Environment, FileSystemLoader, select_autoescape
 from markupsafe import Markup
 
-from reports import bootstrap, claims, figures, tables
+from reports import bootstrap, claims, failures, figures, tables
 from reports import published as pub
 from reports.results import TRACK_LABEL, ResultSet, find, track_of, tracks
 
-EXPERIMENTS = ("table1", "table3", "closeloop", "probes", "scaling")
+EXPERIMENTS = ("table1", "table3", "closeloop", "probes", "scaling", "scaling_data")
 """The paper's parts, always shown (with "no results yet" when missing); result folders of other
 experiments get a part of their own after these."""
 PART_LABEL = {"table1": "Table 1 (continuous control)", "table3": "Table 3 (component ablation)",
               "closeloop": "Closed-loop interval", "probes": "Probes (state / action R²)",
               "scaling": "Scaling (SR against training steps)",
+              "scaling_data": "Scaling (SR against data, state track)",
               "table2": "Table 2 (LIBERO-Goal)",
               "decode": "Physical-state decoding strips", "strips": "Episode strips"}
 PROVENANCE_COLS = ("config_hash", "git_commit", "date", "device", "torch_version")
@@ -268,6 +269,9 @@ def section_sr(rs: ResultSet, out: Path, floors: ResultSet | None = None) -> dic
     fl = dict(floors=floors.df, floors_from=floors.name) if floors is not None else {}
     for t in tables.experiment_tables(rs.experiment, rs.df, meta=rs.meta, **fl):
         sec["tables"].append(_write_table(t, rs.name, out))
+    why = failures.html(rs.df) if len(rs.df) else ""
+    if why:  # which part of the success rule the failed episodes miss (rows with err_* columns)
+        sec["tables"].append({"html": Markup(why), "files": [], "title": "Why episodes fail"})
     figure, suffix, caption, by, what = SR_SECTIONS.get(rs.experiment,
                                                         (None, "", "", "tag", "tag"))
     if figure is not None:
@@ -303,20 +307,25 @@ def section_probes(rs: ResultSet, out: Path) -> dict:
 
 def section_scaling(rs: ResultSet, out: Path) -> dict:
     sec = _section_common(rs)
-    models = tables.scaling_models(rs.meta)
-    sec["tables"].append(_write_table(tables.scaling_spec(rs.df, models), rs.name, out))
+    axis = tables.scaling_axis(rs.experiment)
+    models = tables.scaling_models(rs.meta, axis)
+    sec["tables"].append(_write_table(tables.scaling_spec(rs.df, models, axis), rs.name, out))
+    what = ("training steps (log scale): RWM (solid) and the state oracle (dashed) trained at "
+            "each budget on the same data" if axis == "max_steps" else
+            "episodes of data (log scale): RWM (solid) and the state oracle (dashed) trained "
+            "with the same step budget on each dataset")
     sec["figures"].append(_fig(figures.scaling_figure(rs.df, out, models,
-                                                      name=f"{rs.name}-steps.png"),
-                               "SR against training steps (log scale): RWM (solid) and the state "
-                               "oracle (dashed) trained at each budget on the same data; dotted: "
-                               "the paper's RWM. Below: RWM's validation action R² from encoded "
-                               "neighbours (enc) and along the constructed path (int).", out))
+                                                      name=f"{rs.name}-{axis}.png", axis=axis),
+                               f"SR against {what}; dotted: the paper's RWM. Below: RWM's "
+                               "validation action R² from encoded neighbours (enc) and along "
+                               "the constructed path (int).", out))
     for st in figures.episode_strips(rs, out, prefix=f"{rs.name}-strip", by="tag"):
         sec["strips"].append(_fig(st["path"], _strip_caption(st, "budget"), out))
     return sec
 
 
-BUILDERS = {"probes": section_probes, "scaling": section_scaling}
+BUILDERS = {"probes": section_probes, "scaling": section_scaling,
+            "scaling_data": section_scaling}
 """Experiments whose section is not ``section_sr``."""
 
 

@@ -458,13 +458,24 @@ def render(t: Table, fmt_: str = "md") -> str:
 
 
 # --- other experiments ---------------------------------------------------------------------------
-def scaling_models(meta: dict) -> dict:
-    """(env, method, max_steps) -> the model facts of a scaling results folder's cells."""
+SCALING_AXES = {"max_steps": ("train", "training steps", "Training steps"),
+                "episodes": ("data", "episodes", "Episodes")}
+"""A scaling experiment's axis (its rows' column) -> (config section, axis label, column)."""
+
+
+def scaling_axis(experiment: str) -> str:
+    """``episodes`` for the data axis (``scaling_data``), else ``max_steps``."""
+    return "episodes" if experiment == "scaling_data" else "max_steps"
+
+
+def scaling_models(meta: dict, axis: str = "max_steps") -> dict:
+    """(env, method, axis value) -> the model facts of a scaling results folder's cells."""
     out = {}
+    section = SCALING_AXES[axis][0]
     for c in (meta.get("cells") or {}).values():
-        steps = ((c.get("config") or {}).get("train") or {}).get("max_steps")
-        if c.get("model") and steps is not None:
-            out[(c["env"], c["method"], int(steps))] = c["model"]
+        value = ((c.get("config") or {}).get(section) or {}).get(axis)
+        if c.get("model") and value is not None:
+            out[(c["env"], c["method"], int(value))] = c["model"]
     return out
 
 
@@ -488,24 +499,27 @@ def tagged_spec(df: pd.DataFrame, name: str = "results") -> Table:
                  [AGG_NOTE, _protocol_note(df)] if len(df) else [], "ll" + "r" * (len(envs) + 2))
 
 
-def scaling_spec(df: pd.DataFrame, models: dict | None = None) -> Table:
-    """SR against the training budget (``max_steps``) per env: RWM beside the state oracle,
-    with each point's validation action R^2 (encoded pairs / constructed paths) and the paper's
-    RWM value. ``models`` maps (env, method, max_steps) to the model's validation metrics (the
-    results folder's ``meta.json``)."""
+def scaling_spec(df: pd.DataFrame, models: dict | None = None, axis: str = "max_steps"
+                 ) -> Table:
+    """SR against the training budget (``axis="max_steps"``) or the data (``"episodes"``, the
+    same step budget) per env: RWM beside the state oracle, with each point's validation action
+    R^2 (encoded pairs / constructed paths) and the paper's RWM value. ``models`` maps (env,
+    method, axis value) to the model's validation metrics (the results folder's
+    ``meta.json``)."""
     envs = envs_in(df)
     models = models or {}
-    cols = ["Env", "Training steps", "RWM SR", "RWM hard", "Oracle SR", "RWM val R² enc / int",
+    _, what, head = SCALING_AXES[axis]
+    cols = ["Env", head, "RWM SR", "RWM hard", "Oracle SR", "RWM val R² enc / int",
             "Oracle val R² enc / int", "RWM train s", "RWM SR (published)"]
     rows = []
-    if len(df) and "max_steps" in df:
-        long = sr_long(df, keys=("env", "method", "max_steps"), macro_over="none")
-        hard = sr_long(df, keys=("env", "method", "max_steps"), hard_only=True,
+    if len(df) and axis in df:
+        long = sr_long(df, keys=("env", "method", axis), macro_over="none")
+        hard = sr_long(df, keys=("env", "method", axis), hard_only=True,
                        macro_over="none") if "hard" in df else long.iloc[:0]
         paper = next((r for r in pub.TABLE1 if r.key == "rwm"), None)
 
         def cell(lg, e, m, n):
-            hit = lg[(lg["env"] == e) & (lg["method"] == m) & (lg["max_steps"] == n)]
+            hit = lg[(lg["env"] == e) & (lg["method"] == m) & (lg[axis] == n)]
             return fmt(float(hit["mean"].iloc[0]), float(hit["std"].iloc[0])) if len(hit) else "-"
 
         def r2(e, m, n):
@@ -514,7 +528,7 @@ def scaling_spec(df: pd.DataFrame, models: dict | None = None) -> Table:
             return "-" if a is None else f"{a:.2f} / {b:.2f}"
 
         for e in envs:
-            for n in sorted(int(x) for x in pd.unique(df[df["env"] == e]["max_steps"])):
+            for n in sorted(int(x) for x in pd.unique(df[df["env"] == e][axis])):
                 wall = models.get((e, "rwm", n), {}).get("wall_s")
                 pv = paper.values.get(e) if paper else None
                 rows.append([env_label(e), str(n), cell(long, e, "rwm", n),
@@ -523,12 +537,16 @@ def scaling_spec(df: pd.DataFrame, models: dict | None = None) -> Table:
                              "-" if wall is None else f"{wall:.0f}",
                              str(pv) if pv is not None else "-"])
     notes = [AGG_NOTE.split(";")[0] + ".", _protocol_note(df)] if len(df) else []
-    notes.append("Every point is a model trained from scratch with that many optimiser steps "
-                 "(its own warmup and cosine schedule) on the same dataset; R² of the IDM's "
-                 "action blocks on the validation split, from encoded neighbours (enc) and along "
-                 "the constructed path (int). Wall times were measured on whatever machine ran "
-                 "them, possibly shared.")
-    return Table("scaling", "Scaling: SR against training steps, RWM and the state oracle",
+    notes.append(("Every point is a model trained from scratch with that many optimiser steps "
+                  "(its own warmup and cosine schedule) on the same dataset; " if axis ==
+                  "max_steps" else "Every point is a model trained from scratch with the same "
+                  "optimiser steps on a dataset of that many episodes (the larger datasets "
+                  "extend the smaller ones: episode e is seeded by (seed, e)); ")
+                 + "R² of the IDM's action blocks on the validation split, from encoded "
+                 "neighbours (enc) and along the constructed path (int). Wall times were "
+                 "measured on whatever machine ran them, possibly shared.")
+    name = "scaling" if axis == "max_steps" else "scaling_data"
+    return Table(name, f"Scaling: SR against {what}, RWM and the state oracle",
                  cols, [Block("Ours, measured (the paper's RWM value in the last column)", rows)],
                  notes, "lr" + "r" * (len(cols) - 2))
 
@@ -617,8 +635,9 @@ def experiment_tables(experiment: str, df: pd.DataFrame, published: bool = True,
     """The tables of one experiment's rows (the report's and the terminal's); ``meta`` is the
     results folder's meta.json (the scaling table reads its models' metrics there); ``floors``
     and ``floors_from``: Table 1's borrowed floors (:func:`table1_spec`)."""
-    if experiment == "scaling":
-        return [scaling_spec(df, scaling_models(meta or {}))]
+    if experiment in ("scaling", "scaling_data"):
+        axis = scaling_axis(experiment)
+        return [scaling_spec(df, scaling_models(meta or {}, axis), axis)]
     if experiment == "table1":
         return [table1_spec(df, with_published=published, floors=floors,
                             floors_from=floors_from)]
