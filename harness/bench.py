@@ -76,6 +76,68 @@ def bench_collect(envs=None, steps: int = 400, resolution: int = 64, workers: in
     return rows
 
 
+def _anon_kb(pid: int) -> int:
+    """Anonymous resident memory of a process (``RssAnon`` in /proc/PID/status), in kB; 0 when
+    it is gone or unreadable. Memory-mapped dataset pages are file-backed, not counted here."""
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith("RssAnon:"):
+                    return int(line.split()[1])
+    except OSError:
+        pass
+    return 0
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    try:
+        import os
+
+        for tid in os.listdir(f"/proc/{pid}/task"):
+            with open(f"/proc/{pid}/task/{tid}/children") as f:
+                out += [int(c) for c in f.read().split()]
+    except OSError:
+        pass
+    return out
+
+
+class AnonPeak:
+    """Samples the peak anonymous RSS of this process and of each of its children (the
+    DataLoader workers) every ``every`` seconds, in a thread, while in the ``with`` block."""
+
+    def __init__(self, every: float = 0.1):
+        import os
+        import threading
+
+        self.every, self.me = every, os.getpid()
+        self.peak: dict[int, int] = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self):
+        while not self._stop.is_set():
+            for pid in [self.me, *_children(self.me)]:
+                self.peak[pid] = max(self.peak.get(pid, 0), _anon_kb(pid))
+            self._stop.wait(self.every)
+
+    def __enter__(self):
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join()
+
+    @property
+    def main_mb(self) -> float:
+        return self.peak.get(self.me, 0) / 1024
+
+    @property
+    def workers_mb(self) -> list[float]:
+        return [v / 1024 for k, v in sorted(self.peak.items()) if k != self.me]
+
+
 def _train_rate(args: tuple) -> dict:
     """Samples/s of ``steps`` RWM training steps, through Lightning or a plain torch loop, in a
     fresh process (so peak RSS is this loop's own)."""
@@ -109,6 +171,7 @@ def _train_rate(args: tuple) -> dict:
                                          action_dim=ds.action_dim, total_steps=steps + 2,
                                          **encoder_inputs("rwm", m, cfg.env)), dm=dm)
     warm = 2
+    sampler = AnonPeak().__enter__()
     if mode == "lightning":
         import lightning as L
         from lightning.pytorch.callbacks import Callback
@@ -145,9 +208,13 @@ def _train_rate(args: tuple) -> dict:
             opt.step()
             if i >= warm:
                 dt += time.perf_counter() - t0
+    sampler.__exit__(None, None, None)
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    workers = sampler.workers_mb
     return {"mode": mode, "samples_s": steps * t.batch_size / dt, "step_s": dt / steps,
-            "peak_rss_mb": rss}
+            "peak_rss_mb": rss, "anon_main_mb": sampler.main_mb,
+            "anon_worker_mb": max(workers) if workers else 0.0, "loader_workers": len(workers),
+            "dataset_mb": sum(e["bytes"] for e in ds.manifest["shards"]) / 2**20}
 
 
 def bench_train(cfg, steps: int = 20, threads: int = 1, runs: Path | None = None) -> list[dict]:
@@ -169,11 +236,20 @@ def bench_train(cfg, steps: int = 20, threads: int = 1, runs: Path | None = None
                                                   threads)).result())
     base = rows[0]["samples_s"]
     t = Table(title=f"RWM training throughput ({env}, {preset}: batch {cfg.train.batch_size}, "
-                    f"{cfg.data.resolution} px, {cfg.train.precision}, {threads} thread(s))")
-    for c in ("loop", "samples/s", "s/step", "vs plain", "peak RSS MB"):
+                    f"{cfg.data.resolution} px, {cfg.train.precision}, {threads} thread(s), "
+                    f"{cfg.train.num_workers} loader worker(s), dataset "
+                    f"{rows[0]['dataset_mb']:.0f} MB)")
+    for c in ("loop", "samples/s", "s/step", "vs plain", "peak RSS MB", "anon MB: main",
+              "anon MB: per loader worker (max)"):
         t.add_column(c)
     for r in rows:
         t.add_row(r["mode"], f"{r['samples_s']:.1f}", f"{r['step_s']:.3f}",
-                  f"{r['samples_s'] / base:.2f}x", f"{r['peak_rss_mb']:.0f}")
+                  f"{r['samples_s'] / base:.2f}x", f"{r['peak_rss_mb']:.0f}",
+                  f"{r['anon_main_mb']:.0f}",
+                  f"{r['anon_worker_mb']:.0f} ({r['loader_workers']})"
+                  if r["loader_workers"] else "-")
     console.print(t)
+    console.print("anon: anonymous resident memory (RssAnon), the peak sampled every 0.1 s; "
+                  "the memory-mapped frames are file-backed pages, shared through the page "
+                  "cache, and not in it")
     return rows

@@ -127,3 +127,41 @@ def test_which_methods_read_frames():
                                                                           ModelConfig())
     assert reads_frames("rwm", ModelConfig()) and not reads_frames("rwm",
                                                                    ModelConfig(encoder="mlp"))
+
+
+def test_scaling_data_plans_three_datasets_at_one_step_budget(tmp_path):
+    """scaling_data: one dataset per size (the step budget fixed), RWM and the oracle per env;
+    refused off the state track (its largest datasets are too large to render)."""
+    from harness.config import ConfigError
+    from harness.experiments import plan
+    from harness.runs import dataset_dir
+
+    p = plan("scaling_data", preset="state_smoke", runs=tmp_path)
+    assert {c.tag for c in p.cells} == {"episodes500", "episodes2000", "episodes10000"}
+    assert {c.method for c in p.cells} == {"rwm", "oracle"}
+    for env in ("pusht", "tworoom"):
+        cells = [c for c in p.cells if c.env == env and c.method == "rwm"]
+        assert len({dataset_dir(c.cfg, tmp_path) for c in cells}) == 3
+        assert {c.cfg.train.max_steps for c in cells} == {12}
+        assert {c.cfg.data.episodes for c in cells} == {500, 2000, 10000}
+    with pytest.raises(ConfigError, match="state track"):
+        plan("scaling_data", preset="quick", runs=tmp_path)
+
+
+def test_scaling_table_and_figure_over_episodes(tmp_path):
+    """The scaling table and figure read the data axis (``episodes``) like the steps axis."""
+    from reports import figures, tables
+
+    rows = []
+    for n, sr in ((500, 0.2), (2000, 0.5), (10000, 0.9)):
+        for m in ("rwm", "oracle"):
+            for ep in range(10):
+                rows.append({"env": "tworoom", "method": m, "train_seed": 0, "eval_seed": 0,
+                             "episode": ep, "success": ep < sr * 10, "hard": ep % 2 == 0,
+                             "episodes": n, "tag": f"episodes{n}", "goal_offset": 25,
+                             "budget": 50, "preset": "state"})
+    df = pd.DataFrame(rows)
+    t = tables.experiment_tables("scaling_data", df, meta={})[0]
+    text = tables.render(t, "md")
+    assert "Episodes" in text and "10000" in text and "90.0" in text and "20.0" in text
+    assert figures.scaling_figure(df, tmp_path, axis="episodes").exists()
