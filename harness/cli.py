@@ -310,11 +310,35 @@ def run_cmd(experiment: Annotated[str, typer.Argument(help="table1, table3, clos
                 "--timeout-min", help="Wall-time limit of each job, minutes (a training it "
                 "stops resumes on the next run).")] = 240,
             max_jobs: Annotated[int, typer.Option(
-                "--max-jobs", help="Most Slurm jobs in the queue at once.")] = 64):
+                "--max-jobs", help="Most Slurm jobs in the queue at once.")] = 64,
+            rehearse: Annotated[bool, typer.Option(
+                "--rehearse", help="Run every stage at the preset's real sizes with cut "
+                "counts (minutes on a CPU, into <runs>/rehearsal/), then print the measured "
+                "unit costs and the predicted wall time, memory and disk of the full run "
+                "(meant for --preset paper).")] = False):
     """Run an experiment end to end (collect, train, evaluate or probe), skipping completed
     stages; here or on a Slurm cluster (--launcher slurm)."""
     if workers < 1:
         raise UsageError(f"--workers must be >= 1, got {workers}")
+    if rehearse:
+        if launcher != "local":
+            raise UsageError("--rehearse runs here (--launcher local): it measures this "
+                             "machine")
+        if experiment == "table2":
+            raise UsageError("table2 has no rehearsal (LIBERO runs in its own virtualenv)")
+        from harness.rehearse import RehearsalFailed
+        from harness.rehearse import rehearse as run_rehearsal
+
+        _cluster_options(launcher, partition, gpus_per_job, cpus_per_job, mem_gb,
+                         timeout_min, max_jobs, workers)  # a Slurm option: one line, exit 2
+        try:
+            run_rehearsal(experiment, preset=preset, runs=_runs(runs),
+                          envs=list(dict.fromkeys(env)) if env else None,
+                          methods=list(dict.fromkeys(method)) if method else None,
+                          overrides=list(set_ or []), workers=workers)
+        except RehearsalFailed as e:  # the full run would fail there too
+            fail(f"rehearsal failed: {_one_line(e)}", code=1)
+        return
     cluster = _cluster_options(launcher, partition, gpus_per_job, cpus_per_job, mem_gb,
                                timeout_min, max_jobs, workers)
     if experiment == "table2":  # LIBERO-Goal: its own runner (harness.table2)
