@@ -25,7 +25,7 @@ from reports import bootstrap, claims, failures, figures, tables
 from reports import published as pub
 from reports.results import TRACK_LABEL, ResultSet, find, track_of, tracks
 
-EXPERIMENTS = ("table1", "table3", "closeloop", "probes", "scaling", "scaling_data")
+EXPERIMENTS = ("table1", "table3", "closeloop", "probes", "scaling")
 """The paper's parts, always shown (with "no results yet" when missing); result folders of other
 experiments get a part of their own after these."""
 PART_LABEL = {"table1": "Table 1 (continuous control)", "table3": "Table 3 (component ablation)",
