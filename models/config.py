@@ -13,6 +13,11 @@ from pydantic import Field, model_validator
 
 from envs.config import Section
 
+PIXEL_ENCODERS = ("cnn", "vit_tiny")
+"""``model.encoder`` values that read frames."""
+STATE_ENCODERS = ("mlp",)
+"""``model.encoder`` values that read the probe state."""
+
 
 class ModelConfig(Section):
     """The encoder and the model-step grid, shared by every learned method."""

@@ -11,8 +11,7 @@ import numpy as np
 import torch
 from torch import nn
 
-PIXEL_ENCODERS = ("cnn", "vit_tiny")
-STATE_ENCODERS = ("mlp",)
+from models.config import STATE_ENCODERS
 
 
 class StateFeatures(nn.Module):

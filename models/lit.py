@@ -9,8 +9,8 @@ import lightning as L
 import torch
 
 from envs.config import parse
-from models.config import ModelConfig, RWMConfig, TrainConfig
-from models.encoders import STATE_ENCODERS, Encoder
+from models.config import STATE_ENCODERS, ModelConfig, RWMConfig, TrainConfig
+from models.encoders import Encoder
 from models.rwm import IDM, rwm_losses
 
 

@@ -39,7 +39,6 @@ ENCODER_FIELDS = ("encoder", "latent_dim", "cnn_width", "mlp_hidden", "mlp_layer
 """The ``model`` fields of the learned encoder (the state oracles have none)."""
 ENCODER_ONLY = {"cnn_width": ("cnn",), "mlp_hidden": ("mlp",), "mlp_layers": ("mlp",)}
 """``model`` fields read by one kind of encoder only (left out of the keys of the others)."""
-PIXEL_ENCODERS = ("cnn", "vit_tiny")
 
 METHODS: dict[str, Method] = {m.name: m for m in (
     Method("rwm", "models.lit:RWMModule", "models.planners:rwm_planner", "rwm",
@@ -83,12 +82,16 @@ def method(name: str) -> Method:
 def reads_frames(name: str, model) -> bool:
     """Whether the method, with the ``model`` section ``model``, reads frames (a pixel
     encoder), rather than probe states (a state encoder, the state oracles)."""
+    from models.config import PIXEL_ENCODERS
+
     return "encoder" not in method(name).ignores and model.encoder in PIXEL_ENCODERS
 
 
 def encoder_inputs(name: str, model, env: str) -> dict:
     """The constructor arguments a method's state encoder needs (the env's probe-state size and
     angle indices); none for pixel encoders and the oracles."""
+    from models.config import PIXEL_ENCODERS
+
     if "encoder" in method(name).ignores or model.encoder in PIXEL_ENCODERS:
         return {}
     from envs import env_spec
