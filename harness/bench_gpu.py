@@ -22,6 +22,7 @@ import torch
 from rich.console import Console
 from rich.table import Table
 
+from envs.files import write_json
 from harness.config import Config, apply_overrides
 
 console = Console()
@@ -131,4 +132,16 @@ def bench_gpu(cfg: Config, *, runs: Path, device: str = "cuda", method: str = "r
     tab.add_row(f"{row['images_s']:.0f}", f"{row['samples_s']:.1f}", f"{row['step_s']:.3f}",
                 f"{peak:.2f}", f"{row['episodes_s']:.2f}", f"{row['env_steps_s']:.0f}")
     console.print(tab)
+    out = bench_file(runs, row, dev.type)
+    write_json(out, row)
+    console.print(f"saved to {out}" + (" (read by `harness run ... --rehearse`)"
+                                        if dev.type == "cuda" else ""))
     return row
+
+
+def bench_file(runs: Path, row: dict, device_type: str) -> Path:
+    """Where a bench row is kept: ``<runs>/bench/gpu-<method>-<env>-<preset>.json`` for a GPU
+    (the rows :mod:`harness.rehearse` predicts GPU costs from), ``cpu-...`` for a CPU row (a
+    CPU measurement never stands for a GPU)."""
+    kind = "gpu" if device_type == "cuda" else "cpu"
+    return Path(runs) / "bench" / f"{kind}-{row['method']}-{row['env']}-{row['preset']}.json"

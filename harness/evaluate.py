@@ -47,6 +47,7 @@ class EpisodeResult:
     frames: list | None = None  # (H, W, 3) frames at replans, for strips
     parts: dict | None = None  # part of the success rule -> its error at the end (success or budget)
     parts0: dict | None = None  # the same at the start, before any action
+    final_state: np.ndarray | None = None  # the env's state at the end (success or budget)
 
 
 def run_episodes(env_name: str, planner, starts: np.ndarray, goals: np.ndarray, *,
@@ -154,12 +155,44 @@ def run_episodes(env_name: str, planner, starts: np.ndarray, goals: np.ndarray, 
                 keep = [frames[j][s] for s in sorted(frames[j])][:10] + [goal_imgs[j]]
             results.append(EpisodeResult(bool(success[j]), int(first[j]),
                                          float(env.goal_distance()), hard, wall, plan_s,
-                                         keep, env.success_parts(), parts0[j]))
+                                         keep, env.success_parts(), parts0[j],
+                                         env.get_state().copy()))
         if progress:
             progress(len(results))
     for env in envs:
         env.close()
     return results
+
+
+def typical_failures(results: list[EpisodeResult], k: int) -> list[int]:
+    """Up to ``k`` failed episodes, typical of the failures: those at evenly spaced quantiles of
+    their final distance to the goal (the (i + 1/2) / k-th), nearest the goal first."""
+    failed = sorted((r.final_distance, i) for i, r in enumerate(results) if not r.success)
+    if not failed or k <= 0:
+        return []
+    picks = sorted({min(len(failed) - 1, int((i + 0.5) / k * len(failed))) for i in range(k)})
+    return [failed[p][1] for p in picks]
+
+
+def failure_frames(env_name: str, results: list[EpisodeResult], picks: list[int],
+                   starts: np.ndarray, goals: np.ndarray, *, resolution: int,
+                   env_kwargs: dict | None = None) -> list[list[np.ndarray]]:
+    """For each picked episode, its start, its end and its goal, drawn from the recorded
+    states (so a planner that read no frames gets its failures drawn too)."""
+    from envs import make_env
+
+    env = make_env(env_name, resolution=resolution, **(env_kwargs or {}))
+    env.draw = True
+    rows = []
+    try:
+        for i in picks:
+            env.reset(options={"state": starts[i], "goal_state": goals[i]})
+            start, goal = env.render().copy(), env.goal_image.copy()
+            env.set_state(results[i].final_state)
+            rows.append([start, env.render().copy(), goal])
+    finally:
+        env.close()
+    return rows
 
 
 def write_strip(path: Path, episodes: list[list[np.ndarray]], successes: list[bool]) -> None:

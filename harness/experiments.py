@@ -9,6 +9,8 @@ built once), :func:`run` runs them and writes the results folder::
     <runs>/results/<experiment>-<preset>[-<hash of non-default choices>]/
         episodes.parquet (probes.parquet)   the cells' rows, with columns ``cell`` and ``tag``
         strips/<cell>.png                   the episode (or decoding) strip of each cell
+        strips/<cell>-failures.png          an evaluation cell's typical failures (start, end,
+                                            goal), where it has failures
         meta.json                           the contract the report reads (RESULTS_SCHEMA)
 
 ``meta.json`` holds ``schema_version``, the experiment, preset, envs, methods, seeds, tags and
@@ -308,6 +310,11 @@ def run(p: Plan, runs: Path, workers: int = 2, cluster=None) -> Path:
             entry["strip"] = f"strips/{c.id}.png"
             (p.out / "strips").mkdir(exist_ok=True)
             shutil.copyfile(strip, p.out / entry["strip"])
+        fails = c.folder / "failures.png"
+        if p.spec.stage == "eval" and fails.exists():  # typical failures: start, end, goal
+            entry["failure_strip"] = f"strips/{c.id}-failures.png"
+            (p.out / "strips").mkdir(exist_ok=True)
+            shutil.copyfile(fails, p.out / entry["failure_strip"])
         cells[c.id] = entry
     full = pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()
     write_parquet(full, p.out / p.spec.rows_file)

@@ -114,7 +114,13 @@ def evaluate(cfg: Config, method: str, seed: int, runs: Path) -> Path:
     holding ``episodes.parquet``. Each eval seed is written as it finishes (resumable)."""
     import pandas as pd
 
-    from harness.evaluate import run_episodes, sample_starts, write_strip
+    from harness.evaluate import (
+        failure_frames,
+        run_episodes,
+        sample_starts,
+        typical_failures,
+        write_strip,
+    )
     from models.methods import METHODS, load
     from models.planners import reference_planner
     from models.train import device_label, load_module, run_device
@@ -172,6 +178,14 @@ def evaluate(cfg: Config, method: str, seed: int, runs: Path) -> Path:
                 kept = [r for r in res if r.frames is not None]
                 write_strip(out / "strip.png", [r.frames for r in kept],
                             [r.success for r in kept])
+                # typical failures: start, end and goal of failed episodes at evenly spaced
+                # quantiles of their final distance
+                picks = typical_failures(res, ev.strips)
+                if picks:
+                    write_strip(out / "failures.png", failure_frames(
+                        cfg.env, res, picks, ds.state[starts], ds.state[goals],
+                        resolution=ds.resolution, env_kwargs=ds.env_kwargs),
+                        [False] * len(picks))
             df = pd.DataFrame({
                 "env": cfg.env, "method": method, "train_seed": seed, "eval_seed": es,
                 "episode": np.arange(len(res)), "start_row": starts,

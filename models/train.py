@@ -226,6 +226,7 @@ def _callback_classes():
             self.rng: dict | None = None
             self.wall_before, self.t0 = 0.0, time.perf_counter()
             self.segments: list[int] = []
+            self.val_s, self._val_t0 = 0.0, None  # wall time of validation during training
             self.stop = self.at_step_end = False
             self.install_signals = None
             self._rng_to_restore: dict | None = None
@@ -255,12 +256,22 @@ def _callback_classes():
                 trainer._logger_connector.update_train_step_metrics()
                 raise KeyboardInterrupt
 
+        def on_validation_start(self, trainer, pl_module):
+            if trainer.state.fn == "fit":  # not the final validation (timed on its own)
+                self._val_t0 = time.perf_counter()
+
+        def on_validation_end(self, trainer, pl_module):
+            if self._val_t0 is not None:
+                self.val_s += time.perf_counter() - self._val_t0
+                self._val_t0 = None
+
         def on_save_checkpoint(self, trainer, pl_module, checkpoint):
             self.logger.save()  # the history up to this checkpoint is on disk with it
 
         def state_dict(self):
             return {"epoch": self.epoch, "batches": self.batches, "rng": self.rng,
-                    "wall_s": self.wall(), "segments": list(self.segments)}
+                    "wall_s": self.wall(), "segments": list(self.segments),
+                    "val_s": self.val_s}
 
         def load_state_dict(self, state):
             self.epoch, self.batches = int(state["epoch"]), int(state["batches"])
@@ -268,6 +279,7 @@ def _callback_classes():
             self.rng = self._rng_to_restore = state.get("rng")
             self.wall_before, self.t0 = float(state.get("wall_s", 0.0)), time.perf_counter()
             self.segments = list(state.get("segments", []))
+            self.val_s = float(state.get("val_s", 0.0))
 
     class SafeExceptionCheckpoint(OnExceptionCheckpoint):
         """The interruption checkpoint, written only when the run stopped at the end of a step
@@ -561,7 +573,9 @@ def train(method: str, ds, out: Path, *, model: ModelConfig, section: Section,
         raise KeyboardInterrupt
     # final validation on the whole split, so the summary reflects the final weights
     dm.full_validation()
+    t_val = time.perf_counter()
     trainer.validate(module, datamodule=dm, verbose=False)
+    final_val_s = time.perf_counter() - t_val
     if rank != 0:
         return out
     metrics = {k: v for k, v in trainer.callback_metrics.items()}
@@ -575,6 +589,11 @@ def train(method: str, ds, out: Path, *, model: ModelConfig, section: Section,
                "device": device_label(device), "devices": world,
                "steps": int(trainer.global_step),
                "wall_s": round(wall, 1), "segments": len(state.segments),
+               # validation during training (its fixed subset, inside wall_s), the final one
+               # on the whole split (after wall_s), and their share of the whole
+               "val_s": round(state.val_s, 3), "final_val_s": round(final_val_s, 3),
+               "val_share": round((state.val_s + final_val_s) / max(wall + final_val_s, 1e-9),
+                                  4),
                "resumed_at_steps": state.segments[1:], "train_samples": len(dm.train_set),
                "val_samples": len(dm.val_set), **metrics}
     write_json(out / "summary.json", summary)

@@ -322,7 +322,7 @@ def decode_strips(rs: ResultSet, out: Path) -> list[tuple[str, str, Path]]:
 
 
 def episode_strips(rs: ResultSet, out: Path, prefix: str = "strip",
-                   by: str | None = None) -> list[dict]:
+                   by: str | None = None, kind: str = "strip") -> list[dict]:
     """One strip per (env, method[, by]) of a result set, from its first training seed that
     has one: dicts with env, method, seed, key (the ``by`` value or None) and path. The strip of
     a cell is the one its ``meta.json`` names, so it always belongs to the rows shown."""
@@ -338,7 +338,7 @@ def episode_strips(rs: ResultSet, out: Path, prefix: str = "strip",
         tail = prefix if key is None or str(key) == "" else (
             f"{prefix}-h{key}" if by == "h" else f"{prefix}-{key}")
         for _, r in g.sort_values("train_seed").iterrows():
-            src = rs.strip_of(str(r["cell"]))
+            src = rs.strip_of(str(r["cell"]), kind)
             p = copy_png(src, out / f"{tail}-{env}-{method}-s{int(r['train_seed'])}.png") \
                 if src else None
             if p is not None:

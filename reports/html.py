@@ -248,6 +248,13 @@ def _strip_caption(s: dict, what: str = "") -> str:
             "success, red: failure), then the goal (blue)")
 
 
+def _failure_caption(s: dict) -> str:
+    return (f"{tables.env_label(s['env'])}, {tables.method_label(s['method'])}, training seed "
+            f"{s['seed']}: typical failures (the failed episodes of the first eval seed at "
+            "evenly spaced quantiles of their final distance, nearest first): the start (grey), "
+            "the end (red), the goal (blue)")
+
+
 SR_SECTIONS = {
     # experiment: (figure builder, figure file suffix, caption, strips by, strip key label)
     "table1": (figures.table1_figure, "sr", "Success rate per env, ours (bars, ± std across "
@@ -279,6 +286,10 @@ def section_sr(rs: ResultSet, out: Path, floors: ResultSet | None = None) -> dic
                                    out))
     for s in figures.episode_strips(rs, out, prefix=f"{rs.name}-strip", by=by):
         sec["strips"].append(_fig(s["path"], _strip_caption(s, what), out))
+    if rs.experiment == "table1":  # what failing looks like, per cell kind
+        for s in figures.episode_strips(rs, out, prefix=f"{rs.name}-failures",
+                                        kind="failure_strip"):
+            sec["strips"].append(_fig(s["path"], _failure_caption(s), out))
     return sec
 
 

@@ -55,9 +55,10 @@ class ResultSet:
     def cells(self) -> dict[str, dict]:
         return self.meta.get("cells") or {}
 
-    def strip_of(self, cell: str) -> Path | None:
-        """The strip image of a cell, if it has one."""
-        rel = self.cells.get(cell, {}).get("strip")
+    def strip_of(self, cell: str, kind: str = "strip") -> Path | None:
+        """The strip image of a cell (``kind``: ``strip``, or ``failure_strip``: its typical
+        failures), if it has one."""
+        rel = self.cells.get(cell, {}).get(kind)
         return self.path / rel if rel else None
 
 
@@ -92,14 +93,20 @@ def track_of(rs: ResultSet) -> str:
 
 
 def _rank(rs: ResultSet) -> tuple:
+    """Best preset first; within a preset and experiment, the run that covers most (methods,
+    then training seeds): the full run, then one restricted to fewer seeds (it still orders
+    every method), then one restricted to fewer methods; then by name."""
     p = rs.preset
     order = (*PRESET_ORDER, STATE_PRESET)
-    return (order.index(p) if p in order else len(order), p, rs.name)
+    methods = len(rs.meta.get("methods") or ())
+    seeds = len(rs.meta.get("seeds") or ())
+    return (order.index(p) if p in order else len(order), p, -methods, -seeds, rs.name)
 
 
 def find(runs: Path) -> list[ResultSet]:
     """Every results folder of a runs folder, best preset first (paper, quick, smoke, then the
-    state track's, then others), the full experiment before its restricted runs."""
+    state track's, then others); within one, the run covering most methods, then most training
+    seeds (the full run first)."""
     root = Path(runs) / "results"
     if not root.is_dir():
         return []

@@ -177,6 +177,27 @@ def test_results_are_read_from_meta_json_not_folder_names(tmp_path):
     assert "schema version 99" in results.read(found.path).error
 
 
+def test_the_ledger_reads_the_run_that_covers_most(tmp_path):
+    """Of several runs of one experiment and track, the ledger and Table 1 read the one with
+    most methods, then most training seeds, whatever their folder names sort to."""
+    import shutil
+
+    from reports import results
+
+    src = RUNS / "results" / "table1-smoke"
+    meta = json.loads((src / "meta.json").read_text())
+    assert len(meta["methods"]) > 2
+    for name, methods, seeds in (("table1-smoke-a", meta["methods"][:2], [0, 1, 42]),
+                                 ("table1-smoke-b", meta["methods"], [0]),
+                                 ("table1-smoke-c", meta["methods"], [0, 1])):
+        shutil.copytree(src, tmp_path / "results" / name)
+        (tmp_path / "results" / name / "meta.json").write_text(
+            json.dumps({**meta, "methods": methods, "seeds": seeds}))
+    found = results.find(tmp_path)
+    assert [rs.name for rs in found] == ["table1-smoke-c", "table1-smoke-b", "table1-smoke-a"]
+    assert results.tracks(found)["pixels"]["table1"].name == "table1-smoke-c"
+
+
 # --- the HTML report -------------------------------------------------------------------------------
 def test_report_from_fixture(built):
     out, info = built

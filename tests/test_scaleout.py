@@ -4,6 +4,7 @@ checked before work starts, the optional loggers (tensorboard event files, wandb
 
 from __future__ import annotations
 
+import json
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 
@@ -156,6 +157,10 @@ def test_bench_gpu_on_the_cpu_at_the_smoke_size(tmp_path):
     assert row["images_s"] > row["samples_s"] > 0 and row["peak_gib"] > 0
     assert row["eval_episodes"] == 2 and row["episodes_s"] > 0  # smoke: eval.num_envs=2
     assert row["resolution"] == 32 and row["batch"] == 16 and row["encoder"] == "cnn"
+    # the row is kept, as a CPU row: the rehearsal's GPU predictions never read it
+    saved = tmp_path / "bench" / "cpu-rwm-tworoom-smoke.json"
+    assert json.loads(saved.read_text())["samples_s"] == row["samples_s"]
+    assert not list((tmp_path / "bench").glob("gpu*.json"))
 
 
 def test_evaluation_runs_on_the_device_the_model_trained_on(tmp_path, monkeypatch):

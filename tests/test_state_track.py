@@ -44,6 +44,29 @@ def test_table1_on_the_state_track(state_runs):
     assert manifest["frames"] is False
     for cell in meta["cells"].values():
         assert cell["config"]["model"]["encoder"] == "mlp"
+    # typical failures are drawn from the recorded states, though nothing read frames: every
+    # cell with a failed episode in its first eval seed has a strip of start, end and goal
+    first = rows[rows.eval_seed == rows.eval_seed.min()]
+    failing = set(first[~first.success].cell)
+    assert failing  # the floors fail on 4 episodes
+    for cid, cell in meta["cells"].items():
+        if cid in failing:
+            png = folder / cell["failure_strip"]
+            assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        else:
+            assert "failure_strip" not in cell
+
+
+def test_typical_failures_are_spread_over_the_final_distances():
+    from harness.evaluate import EpisodeResult, typical_failures
+
+    dist = [5.0, 0.1, 9.0, 3.0, 7.0, 1.0, 2.0]
+    res = [EpisodeResult(i == 1, 3 if i == 1 else -1, d, False, 0.0) for i, d in enumerate(dist)]
+    # failures by distance: 1.0 (5), 2.0 (6), 3.0 (3), 5.0 (0), 7.0 (4), 9.0 (2)
+    assert typical_failures(res, 3) == [6, 0, 2]  # quantiles 1/6, 3/6, 5/6
+    assert typical_failures(res, 1) == [0]  # the median failure
+    assert sorted(typical_failures(res, 10)) == [0, 2, 3, 4, 5, 6]  # no more than there are
+    assert typical_failures(res[1:2], 3) == [] and typical_failures(res, 0) == []
 
 
 @pytest.mark.parametrize("method", ["rwm", "lewm", "gcidm"])
@@ -62,6 +85,13 @@ def test_learned_methods_read_probe_states(state_runs, method):
     feats = mod.encoder.backbone.features if method == "rwm" else None
     if feats is not None:
         assert not torch.allclose(feats.std, torch.ones_like(feats.std))
+    # the summary says what validation cost: during training (its fixed subset, validated at
+    # steps 6 and 12 of 12) and once at the end on the whole split, with their share
+    s = json.loads((run / "summary.json").read_text())
+    assert s["val_s"] > 0 and s["final_val_s"] > 0
+    total = s["wall_s"] + s["final_val_s"]
+    assert 0 < s["val_share"] < 1
+    assert s["val_share"] == pytest.approx((s["val_s"] + s["final_val_s"]) / total, abs=0.02)
 
 
 def test_state_evaluation_draws_only_the_strip(monkeypatch):
