@@ -235,8 +235,12 @@ def bench_train(cfg, steps: int = 20, threads: int = 1, runs: Path | None = None
             rows.append(pool.submit(_train_rate, (mode, to_dict(cfg), str(root), steps,
                                                   threads)).result())
     base = rows[0]["samples_s"]
+    from models.methods import reads_frames
+
+    obs = (f"{cfg.data.resolution} px" if reads_frames("rwm", cfg.model)
+           else f"{cfg.model.encoder} encoder on the probe state")
     t = Table(title=f"RWM training throughput ({env}, {preset}: batch {cfg.train.batch_size}, "
-                    f"{cfg.data.resolution} px, {cfg.train.precision}, {threads} thread(s), "
+                    f"{obs}, {cfg.train.precision}, {threads} thread(s), "
                     f"{cfg.train.num_workers} loader worker(s), dataset "
                     f"{rows[0]['dataset_mb']:.0f} MB)")
     for c in ("loop", "samples/s", "s/step", "vs plain", "peak RSS MB", "anon MB: main",

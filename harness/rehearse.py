@@ -363,7 +363,8 @@ def predict_job(full, meas: dict[int, dict], *, cpu_cores: int, bench: dict | No
         step_s = a0 + a1 * bs
         val_rate = sum(x["val_cpu"] for x in ms) / max(1, sum(x["val_samples"] for x in ms))
         val_every = max(1, min(t.val_every, steps))
-        val_n = (steps // val_every) * min(t.val_batches * bs, n_val) + n_val
+        final_n = min(t.final_val_batches * bs, n_val) if t.final_val_batches else n_val
+        val_n = (steps // val_every) * min(t.val_batches * bs, n_val) + final_n
         # setup, the first step (loader start-up, warm-up), checkpoints: once per training
         fixed = statistics.median(max(0.0, x["cpu_s"] - sum(x["step_cpu"]) - x["val_cpu"])
                                   + x["children_cpu_s"] / max(1, cpu_cores) for x in ms)

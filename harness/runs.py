@@ -35,8 +35,8 @@ from pathlib import Path
 from harness.config import Config, stable_hash, to_dict
 
 DEFAULT_RUNS = "runs"
-TRAIN_RUNTIME = ("num_workers", "threads", "val_every", "val_batches", "accelerator", "strategy",
-                 "logger", "devices")
+TRAIN_RUNTIME = ("num_workers", "threads", "val_every", "val_batches", "final_val_batches",
+                 "accelerator", "strategy", "logger", "devices")
 """``train`` fields left out of model keys as they are: those that do not change the trained
 weights (where the logs go, the strategy, which device type runs it, as an ``auto`` accelerator
 already did) and ``devices``, which is added when it is not 1 (several data-parallel processes

@@ -155,7 +155,13 @@ class TrainConfig(Section):
     """Validation during training reads a fixed, seeded subset of this many batches of the
     validation split (0: all of it), so that its cost does not grow with the dataset; the final
     validation after the last step, whose metrics ``summary.json`` reports, reads the whole
-    split. Validation only monitors: the model kept is the last step's, whatever it shows."""
+    split (up to ``final_val_batches``). Validation only monitors: the model kept is the last
+    step's, whatever it shows."""
+    final_val_batches: int = Field(100, ge=0)
+    """The final validation (its metrics are ``summary.json``'s) reads a fixed, seeded subset of
+    this many batches of the validation split when the split is larger (0: all of it). At the
+    quick preset's 200 episodes the split is smaller, so it reads all of it; at 2,000 episodes
+    the whole split (550 batches) cost as much as 500 training steps."""
     num_workers: int = Field(1, ge=0)
     """DataLoader worker processes."""
     threads: int = Field(0, ge=0)

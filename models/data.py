@@ -9,8 +9,9 @@ seeded; action mean/std are fitted on the training split's rows and stored in th
 
 Validation during training (every ``train.val_every`` steps) reads a fixed, seeded subset of
 ``train.val_batches`` batches of the validation split, so that its cost does not grow with the
-dataset; :meth:`SegmentDataModule.full_validation` switches to the whole split for the final
-validation.
+dataset; :meth:`SegmentDataModule.full_validation` switches, for the final validation, to a
+larger fixed, seeded subset of ``train.final_val_batches`` batches (the whole split when it is
+smaller, or with 0).
 
 Loader workers receive the dataset as its folder (``TrajectoryDataset.__reduce__``) and map the
 shards again, so their memory does not grow with the dataset or with ``train.num_workers``.
@@ -115,7 +116,7 @@ class SegmentDataModule(L.LightningDataModule):
     def __init__(self, ds: TrajectoryDataset, *, frame_skip: int, segment: int, history: int,
                  batch_size: int, val_frac: float = 0.1, seed: int = 0, num_workers: int = 0,
                  heldout_frac: float = 0.0, rank: int = 0, world: int = 1, frames: bool = True,
-                 val_batches: int = 0):
+                 val_batches: int = 0, final_val_batches: int = 0):
         super().__init__()
         self.frames = frames
         """Whether batches carry frames (False: the model reads probe states only)."""
@@ -145,15 +146,24 @@ class SegmentDataModule(L.LightningDataModule):
         self.mean, self.std = action_stats(ds, train_rows)
         self.train_set = SegmentSet(self.view, self.train_anchors, self.mean, self.std, frames)
         self.val_set = SegmentSet(self.view, self.val_anchors, self.mean, self.std, frames)
-        self.val_subset = self.val_set
+        self.val_subset = self._val_part(val_batches, 1)
         """What validation during training reads: ``val_batches`` batches of the split drawn
         once (seeded), or the whole split."""
-        if 0 < val_batches and val_batches * batch_size < len(self.val_anchors):
-            pick = np.random.default_rng([seed, 1]).choice(
-                len(self.val_anchors), val_batches * batch_size, replace=False)
-            self.val_subset = SegmentSet(self.view, self.val_anchors[np.sort(pick)], self.mean,
-                                         self.std, frames)
+        self.final_val_set = self._val_part(final_val_batches, 2)
+        """What the final validation reads: ``final_val_batches`` batches drawn once (seeded,
+        independently of ``val_subset``), or the whole split."""
         self._full_val = False
+
+    def _val_part(self, batches: int, stream: int) -> SegmentSet:
+        """``batches`` batches of the validation split, drawn once from the seeded random
+        stream ``stream``; the whole split when it is not larger (or ``batches`` is 0)."""
+        n = batches * self.bs
+        if not 0 < n < len(self.val_anchors):
+            return self.val_set
+        pick = np.random.default_rng([self.seed, stream]).choice(len(self.val_anchors), n,
+                                                                 replace=False)
+        return SegmentSet(self.view, self.val_anchors[np.sort(pick)], self.mean, self.std,
+                          self.frames)
 
     @property
     def train_batches(self) -> int:
@@ -189,10 +199,11 @@ class SegmentDataModule(L.LightningDataModule):
         return self._loader(self.train_set, True, start)
 
     def val_dataloader(self):
-        return self._loader(self.val_set if self._full_val else self.val_subset, False)
+        return self._loader(self.final_val_set if self._full_val else self.val_subset, False)
 
     def full_validation(self) -> None:
-        """From now on validation reads the whole split (the final validation)."""
+        """From now on validation reads the final validation's part of the split
+        (``final_val_set``: the whole split unless ``final_val_batches`` bounds it)."""
         self._full_val = True
 
     def train_probe_states(self) -> np.ndarray:

@@ -510,7 +510,7 @@ def train(method: str, ds, out: Path, *, model: ModelConfig, section: Section,
                            history=m.history, batch_size=t.batch_size, val_frac=t.val_frac,
                            seed=seed, num_workers=t.num_workers, heldout_frac=t.heldout_frac,
                            rank=rank, world=world, frames=reads_frames(method, model),
-                           val_batches=t.val_batches)
+                           val_batches=t.val_batches, final_val_batches=t.final_val_batches)
     steps_per_epoch = dm.train_batches
     total = t.epochs * steps_per_epoch if t.epochs > 0 else t.max_steps
     kwargs = dict(**sections, resolution=ds.resolution, action_dim=ds.action_dim,
@@ -571,7 +571,8 @@ def train(method: str, ds, out: Path, *, model: ModelConfig, section: Section,
     trainer.save_checkpoint(final)  # the final weights (a step count val_every may not divide)
     if state.stop:  # asked to stop during the last step: the rerun promotes this checkpoint
         raise KeyboardInterrupt
-    # final validation on the whole split, so the summary reflects the final weights
+    # final validation (the whole split, or final_val_batches of it), so the summary reflects
+    # the final weights
     dm.full_validation()
     t_val = time.perf_counter()
     trainer.validate(module, datamodule=dm, verbose=False)
@@ -595,7 +596,8 @@ def train(method: str, ds, out: Path, *, model: ModelConfig, section: Section,
                "val_share": round((state.val_s + final_val_s) / max(wall + final_val_s, 1e-9),
                                   4),
                "resumed_at_steps": state.segments[1:], "train_samples": len(dm.train_set),
-               "val_samples": len(dm.val_set), **metrics}
+               "val_samples": len(dm.val_set), "final_val_samples": len(dm.final_val_set),
+               **metrics}
     write_json(out / "summary.json", summary)
     _promote(final, out / "model.ckpt", module, total)
     write_json(out / "status.json", {"state": "done", "wall_s": wall})

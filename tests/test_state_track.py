@@ -146,6 +146,17 @@ def test_validation_reads_a_fixed_subset_then_the_whole_split(smoke_dataset):
     assert "frames" not in batches[0]  # a model that reads probe states loads no frame
     dm.full_validation()
     assert sum(len(b["actions"]) for b in dm.val_dataloader()) == len(dm.val_set)
+    # a bounded final validation: its own seeded subset, larger than the one during training
+    capped = SegmentDataModule(ds, frame_skip=5, segment=3, history=3, batch_size=4, seed=0,
+                               val_frac=0.5, val_batches=1, final_val_batches=3, frames=False)
+    assert len(capped.final_val_set) == 12 < len(capped.val_set)
+    assert set(capped.final_val_set.anchors) <= set(capped.val_set.anchors)
+    capped.full_validation()
+    assert sum(len(b["actions"]) for b in capped.val_dataloader()) == 12
+    # larger than the split: the whole split
+    whole = SegmentDataModule(ds, frame_skip=5, segment=3, history=3, batch_size=4, seed=0,
+                              val_frac=0.5, final_val_batches=1000, frames=False)
+    assert whole.final_val_set is whole.val_set
 
 
 def test_which_methods_read_frames():
