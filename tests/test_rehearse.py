@@ -55,7 +55,8 @@ def test_training_fits_step_cost_and_memory_over_the_batch():
     steps = 10 * ((n - n_val) // 128)
     assert p["units"] == steps
     step = 0.1 + 0.1 * 128  # fitted: 0.1 s + 0.1 s per sample
-    val_n = (steps // 250) * 20 * 128 + n_val
+    # 20 batches at each validation, then the final one: 100 batches of the split
+    val_n = (steps // 250) * 20 * 128 + min(100 * 128, n_val)
     val_rate = 4.0 / 20
     assert p["cpu_s"] == pytest.approx(p["fixed_s"] + steps * step + val_n * val_rate)
     # CPU outside the steps and validation, plus the children's CPU over the cores (median)
