@@ -6,13 +6,11 @@ SIGTERM (``timeout``, Slurm, container runtimes) stops nox like Ctrl-C: it passe
 the command it runs (``harness sweep`` then stops its workers and keeps what is finished).
 """
 
-import os
 import signal
 
 import nox
 
 nox.options.sessions = ["tests"]
-os.environ.setdefault("MUJOCO_GL", "egl")
 INSTALL = ["-c", "constraints.txt", "-e", ".[dev]"]
 
 
@@ -32,15 +30,14 @@ def _install(session, *args):
 @nox.session(reuse_venv=True)
 def tests(session):
     _install(session, *INSTALL)
-    session.run("pytest", "-q", *session.posargs, env={"MUJOCO_GL": "egl"})
+    session.run("pytest", "-q", *session.posargs)
 
 
 @nox.session(reuse_venv=True)
 def faults(session):
     """Killed workers, SIGTERM, two sweep workers on PostgreSQL ($RWM_TEST_PG_URL, else skipped)."""
     _install(session, "-c", "constraints.txt", "-e", ".[dev,postgres]")
-    session.run("pytest", "-q", "-rs", "-m", "faults", *session.posargs,
-                env={"MUJOCO_GL": "egl"})
+    session.run("pytest", "-q", "-rs", "-m", "faults", *session.posargs)
 
 
 @nox.session(reuse_venv=True)
@@ -55,4 +52,4 @@ def sweep(session):
     # on an interrupt nox waits a second for the command (which may have had the signal too),
     # then sends it SIGTERM and gives it the time to stop its workers (sweeps.worker.STOP_GRACE_S)
     session.run("harness", "sweep", "--preset", "quick", *session.posargs,
-                env={"MUJOCO_GL": "egl"}, interrupt_timeout=1.0, terminate_timeout=20.0)
+                interrupt_timeout=1.0, terminate_timeout=20.0)

@@ -1,16 +1,14 @@
 """Render the README's pictures: for each env, a start frame beside its goal (25 steps later
 under the env's data policy). Regenerate with: python docs/make_env_pictures.py"""
 
-import os
 
-os.environ.setdefault("MUJOCO_GL", "egl")
 
-from pathlib import Path  # noqa: E402
+from pathlib import Path
 
-import numpy as np  # noqa: E402
-from PIL import Image  # noqa: E402
+import numpy as np
+from PIL import Image
 
-from envs import ENVS, make_env, make_policy  # noqa: E402
+from envs import ENVS, make_env, make_policy
 
 OUT = Path(__file__).parent / "img"
 

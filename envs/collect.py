@@ -68,7 +68,6 @@ def _collect_shard(args: tuple) -> dict:
     """Worker: collect the episodes of one shard and write it. Runs in a fresh process."""
     (env_name, resolution, seed, steps, episodes, path, policy_name, pkw, render_every, ekw,
      render) = args
-    os.environ.setdefault("MUJOCO_GL", "egl")
     from envs import make_env, make_policy
 
     with task():

@@ -38,16 +38,12 @@ state. Deviations from OGBench, all documented here:
 
 from __future__ import annotations
 
-import os
+import gymnasium as gym
+import mujoco
+import numpy as np
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-
-import gymnasium as gym  # noqa: E402
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
-
-from envs.base import Array, CollectPolicy, EnvSpec, GoalEnv  # noqa: E402
-from envs.mujoco_render import MujocoRenderer  # noqa: E402
+from envs.base import Array, CollectPolicy, EnvSpec, GoalEnv
+from envs.mujoco_render import MujocoRenderer
 
 try:
     from ogbench.manipspace import lie

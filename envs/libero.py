@@ -140,7 +140,7 @@ class Worker:
         why = unavailable_reason() if python is None else _check(str(python))
         if why:
             raise LiberoUnavailable(why)
-        env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
+        env = {**os.environ, "MUJOCO_GL": os.environ["MUJOCO_GL"],  # set by envs/__init__
                "PYTHONDONTWRITEBYTECODE": "1"}
         env.pop("PYTHONPATH", None)
         self.proc = subprocess.Popen([str(python or libero_python()), str(WORKER)],

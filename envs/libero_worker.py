@@ -213,7 +213,6 @@ def _versions() -> dict:
 
 
 def main() -> None:
-    os.environ.setdefault("MUJOCO_GL", "egl")
     proto_out = os.fdopen(os.dup(sys.stdout.fileno()), "wb")
     os.dup2(sys.stderr.fileno(), sys.stdout.fileno())  # LIBERO's prints: to stderr
     proto_in = os.fdopen(os.dup(sys.stdin.fileno()), "rb")

@@ -14,13 +14,10 @@ option does not draw; ``geom_group`` is a visual-only attribute (collisions are 
 
 from __future__ import annotations
 
-import os
 from collections.abc import Iterable
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
+import mujoco
+import numpy as np
 
 HIDDEN_GROUP = 5
 """Geom group used for hidden geoms (MuJoCo's default ``MjvOption`` draws groups 0-2 only)."""

@@ -30,7 +30,6 @@ def _on_sigterm(signum, frame):
 def worker_init() -> None:
     """Pool initializer: SIGINT ignored (the parent stops its workers), SIGTERM a
     ``KeyboardInterrupt`` inside a task."""
-    os.environ.setdefault("MUJOCO_GL", "egl")
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, _on_sigterm)
 

@@ -13,9 +13,15 @@
   ``goal_offset`` steps left) whose goal, the same episode's state ``goal_offset`` steps later,
   already holds at t = 0 under the env's own success test (le-wm issue 23: such starts inflate
   SR), measured on up to ``max_pairs`` starts drawn as the evaluation draws them.
+
+Collection records the block for the default goal offset (25 steps) in the manifest; a report
+on an evaluation with another ``eval.goal_offset`` reads ``provenance_for(folder, offset)``,
+which computes the block for that offset once and keeps it beside the manifest.
 """
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import numpy as np
 
@@ -101,6 +107,30 @@ def dataset_provenance(env_name: str, states: Array, probe: Array, actions: Arra
         "already_solved_frac": round(float(solved), 4),
         "already_solved_pairs": int(len(starts)),
     }
+
+
+def provenance_for(folder: str | Path, goal_offset: int) -> dict:
+    """The provenance block of the dataset in ``folder`` for ``goal_offset``: the manifest's
+    when it was computed for that offset, else computed from the data once and kept in
+    ``provenance-o<offset>.json`` beside the manifest (empty if the folder has no manifest)."""
+    from envs.dataset import MANIFEST, TrajectoryDataset
+    from envs.files import read_json, write_json
+
+    folder = Path(folder)
+    m = read_json(folder / MANIFEST, {}) or {}
+    prov = m.get("provenance") or {}
+    if not m or prov.get("goal_offset") == goal_offset:
+        return prov
+    side = folder / f"provenance-o{int(goal_offset)}.json"
+    kept = read_json(side, None)
+    if isinstance(kept, dict) and kept.get("goal_offset") == goal_offset:
+        return kept
+    ds = TrajectoryDataset(folder, verify=False)
+    out = {"policy": m.get("policy"), **dataset_provenance(
+        m["env"], ds.state, ds.probe_state, ds.action, ds.episode, goal_offset=goal_offset)}
+    del ds
+    write_json(side, out)
+    return out
 
 
 def format_provenance(prov: dict) -> list[str]:

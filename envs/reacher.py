@@ -36,16 +36,12 @@ shadows and multisampling off; the dm_control target sphere belongs to the origi
 
 from __future__ import annotations
 
-import os
+import gymnasium as gym
+import mujoco
+import numpy as np
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-
-import gymnasium as gym  # noqa: E402
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
-
-from envs.base import Array, EnvSpec, GoalEnv  # noqa: E402
-from envs.mujoco_render import MujocoRenderer  # noqa: E402
+from envs.base import Array, EnvSpec, GoalEnv
+from envs.mujoco_render import MujocoRenderer
 
 try:
     from dm_control.suite import reacher as dmc_reacher

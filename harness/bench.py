@@ -17,9 +17,7 @@ console = Console()
 def _rollout_rate(args: tuple) -> float:
     """Env steps/s of the data policy, with or without rendering, in this process (episodes of
     200 steps, as the presets collect)."""
-    import os
 
-    os.environ.setdefault("MUJOCO_GL", "egl")
     from envs import make_env, make_policy
 
     name, steps, resolution, render = args
@@ -141,10 +139,8 @@ class AnonPeak:
 def _train_rate(args: tuple) -> dict:
     """Samples/s of ``steps`` RWM training steps, through Lightning or a plain torch loop, in a
     fresh process (so peak RSS is this loop's own)."""
-    import os
     import resource
 
-    os.environ.setdefault("MUJOCO_GL", "egl")
     import torch
 
     from harness.config import from_dict, to_dict

@@ -11,17 +11,14 @@ the command and its workers promptly, keeping what is complete (exit code 130 or
 from __future__ import annotations
 
 import functools
-import os
 import sys
 from pathlib import Path
 from typing import Annotated
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+import typer
+from typer.core import TyperGroup
 
-import typer  # noqa: E402
-from typer.core import TyperGroup  # noqa: E402
-
-from harness.config import (  # noqa: E402
+from harness.config import (
     DEFAULT_PRESET,
     PRESETS,
     SECTIONS,
@@ -30,7 +27,7 @@ from harness.config import (  # noqa: E402
     describe,
     make_config,
 )
-from harness.logs import quiet_libraries  # noqa: E402
+from harness.logs import quiet_libraries
 
 
 class OneLineErrors(TyperGroup):

@@ -105,7 +105,6 @@ def stage_job(kind: str, cfg_dict: dict, method: str, seed: int, runs: str,
     (what a local worker runs). Returns its outcome as plain values (an exception's type does
     not survive submitit's pickled traceback): ``{"ok", "wall_s"}`` or ``{"ok": False,
     "fatal", "error"}``."""
-    os.environ.setdefault("MUJOCO_GL", "egl")
     import torch
 
     from envs.procs import interrupt_on_sigterm

@@ -251,15 +251,20 @@ def _protocol(p: Plan) -> dict:
     return out
 
 
-def _dataset_facts(folder: Path) -> dict:
-    """What the report shows about a dataset: its size, policy and provenance block."""
+def _dataset_facts(folder: Path, goal_offset: int) -> dict:
+    """What the report shows about a dataset: its size, policy and provenance block, the
+    latter for the evaluation's ``goal_offset`` (object motion and already-solved starts)."""
     from envs.dataset import MANIFEST
     from envs.files import read_json
+    from envs.provenance import provenance_for
 
     m = read_json(folder / MANIFEST, {}) or {}
     keep = ("env", "policy", "episodes", "episode_steps", "env_steps", "resolution",
-            "render_every", "env_kwargs", "collect_wall_s", "content_hash", "provenance")
-    return {k: m[k] for k in keep if k in m}
+            "render_every", "env_kwargs", "collect_wall_s", "content_hash")
+    out = {k: m[k] for k in keep if k in m}
+    if "provenance" in m:
+        out["provenance"] = provenance_for(folder, goal_offset)
+    return out
 
 
 def _model_facts(folder: Path, runs: Path) -> dict:
@@ -295,7 +300,7 @@ def run(p: Plan, runs: Path, workers: int = 2, cluster=None) -> Path:
                  "artifact": str(c.folder.relative_to(runs)), "strip": None,
                  "dataset": str(data.relative_to(runs)), "config": to_dict(c.cfg)}
         if entry["dataset"] not in datasets:
-            datasets[entry["dataset"]] = _dataset_facts(data)
+            datasets[entry["dataset"]] = _dataset_facts(data, c.cfg.eval.goal_offset)
         if c.method in METHODS:  # the trained model's validation metrics (scaling curves)
             entry["model"] = _model_facts(model_dir(c.cfg, c.method, c.seed, runs), runs)
         rows = c.folder / p.spec.rows_file

@@ -143,7 +143,6 @@ def merge(jobs: list[Job]) -> list[Job]:
 
 def _run_job(kind: str, cfg_dict: dict, method: str, seed: int, runs: str) -> float:
     """One job in a stage process (spawned, one torch thread)."""
-    os.environ.setdefault("MUJOCO_GL", "egl")
     import torch
 
     torch.set_num_threads(1)

@@ -9,13 +9,11 @@ exits with 130 or 143 then, the others with 0 (Lightning stops rank 0 when anoth
 
 from __future__ import annotations
 
-import os
 import sys
 from pathlib import Path
 
 
 def main(path: str) -> int:
-    os.environ.setdefault("MUJOCO_GL", "egl")
     from envs.config import parse
     from envs.dataset import TrajectoryDataset
     from envs.files import read_json

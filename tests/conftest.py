@@ -7,11 +7,7 @@ folder use ``tmp_path``.
 
 from __future__ import annotations
 
-import os
-
-os.environ.setdefault("MUJOCO_GL", "egl")
-
-import pytest  # noqa: E402
+import pytest
 
 
 @pytest.fixture(scope="session")

@@ -170,6 +170,19 @@ def test_manifest_carries_the_data_provenance(tmp_path):
     assert 0.0 <= prov["already_solved_frac"] <= 1.0
     assert prov["already_solved_pairs"] == 2 * (61 - 25)
     assert any("already solved" in line for line in format_provenance(prov))
+    # another eval.goal_offset: the block is computed for it once and kept beside the manifest
+    from envs.provenance import provenance_for
+
+    assert provenance_for(out, 25) == prov
+    p40 = provenance_for(out, 40)
+    assert p40["goal_offset"] == 40 and p40["already_solved_pairs"] == 2 * (61 - 40)
+    d40 = np.linalg.norm(ds.probe_state[40:, 2:4] - ds.probe_state[:-40, 2:4], axis=1)
+    same40 = ds.episode[40:] == ds.episode[:-40]
+    assert p40["motion_per_goal_offset"]["block"]["mean"] == pytest.approx(d40[same40].mean(),
+                                                                         rel=1e-3)
+    assert (out / "provenance-o40.json").exists() and provenance_for(out, 40) == p40
+    assert "motion per 40 steps" in " ".join(format_provenance(p40))
+    TrajectoryDataset(out)  # the side file does not disturb the dataset's verification
 
 
 def test_already_solved_fraction_counts_starts_that_hold_their_goal():

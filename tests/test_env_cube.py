@@ -6,17 +6,13 @@ step with ``_apply_action`` to skip the ~60 ms software rendering of each frame.
 
 from __future__ import annotations
 
-import os
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
-from gymnasium.utils.env_checker import check_env  # noqa: E402
-
-from envs import env_spec, make_policy  # noqa: E402
-from envs.cube import NQ, SUCCESS_TOL, Cube, CubeNoisyOracle  # noqa: E402
-from envs.mujoco_render import HIDDEN_GROUP  # noqa: E402
+from envs import env_spec, make_policy
+from envs.cube import NQ, SUCCESS_TOL, Cube, CubeNoisyOracle
+from envs.mujoco_render import HIDDEN_GROUP
 
 RES = 64
 A = 5

@@ -2,18 +2,14 @@
 
 from __future__ import annotations
 
-import os
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
-from gymnasium.utils.env_checker import check_env  # noqa: E402
-
-from envs import env_spec, make_policy  # noqa: E402
-from envs.base import RandomPolicy  # noqa: E402
-from envs.mujoco_render import HIDDEN_GROUP  # noqa: E402
-from envs.reacher import CONTROL_TIMESTEP, QPOS_TOL, Reacher, dmc_reacher, wrap_angle  # noqa: E402
+from envs import env_spec, make_policy
+from envs.base import RandomPolicy
+from envs.mujoco_render import HIDDEN_GROUP
+from envs.reacher import CONTROL_TIMESTEP, QPOS_TOL, Reacher, dmc_reacher, wrap_angle
 
 RES = 64
 A = 2

@@ -408,7 +408,7 @@ def test_evaluation_verifies_its_dataset_once(tmp_path, smoke_runs, smoke_cfg):
 
 # --- real commands: kill -9, two at once, SIGTERM, a tmpfs (marked faults) --------------------
 def _start(*args: str, runs: Path, **kw) -> subprocess.Popen:
-    env = {**os.environ, "MUJOCO_GL": "egl", "PYTHONUNBUFFERED": "1"}
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     return subprocess.Popen([sys.executable, "-m", "harness.cli", *args, "--runs", str(runs)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
                             start_new_session=True, cwd=Path(__file__).parent.parent, **kw)
@@ -598,7 +598,7 @@ def test_a_real_full_disk_on_a_small_tmpfs(size, tmp_path, uninterrupted):
         f"{cmd} > {tmp_path}/second.txt 2>&1; echo $? > {tmp_path}/second.rc",
         f"cp -r {mnt}/runs {saved}",
     ])
-    env = {**os.environ, "MUJOCO_GL": "egl"}
+    env = dict(os.environ)
     subprocess.run(["unshare", "-m", "sh", "-c", script], env=env, timeout=900,
                    cwd=Path(__file__).parent.parent, check=True)
     first = (tmp_path / "first.txt").read_text()

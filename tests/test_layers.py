@@ -31,10 +31,38 @@ def _imports(path: Path) -> set[str]:
     return out
 
 
+def _sources():
+    for package in OURS:
+        yield from sorted((ROOT / package).rglob("*.py"))
+
+
+def test_no_relative_imports():
+    """Every import names its package, so a reader (and the layer test) sees where it points."""
+    bad = [str(p.relative_to(ROOT)) for p in _sources()
+           for node in ast.walk(ast.parse(p.read_text()))
+           if isinstance(node, ast.ImportFrom) and node.level]
+    assert not bad, bad
+
+
+def test_one_place_sets_the_mujoco_gl_default():
+    """``MUJOCO_GL`` is read when MuJoCo is imported; ``envs/__init__.py`` sets its default, and
+    every MuJoCo import of ours goes through the ``envs`` package."""
+    setters = []
+    for p in [*_sources(), *sorted((ROOT / "tests").glob("test_*.py")), ROOT / "noxfile.py",
+              *sorted((ROOT / "docs").glob("*.py"))]:
+        for node in ast.walk(ast.parse(p.read_text())):
+            if isinstance(node, ast.Constant) and node.value == "MUJOCO_GL":
+                setters.append(str(p.relative_to(ROOT)))
+    setters = [s for s in setters if s != "tests/test_layers.py"]  # this test names it
+    assert sorted(set(setters)) == ["envs/__init__.py", "envs/libero.py"], setters
+    # envs/libero.py only passes the value on to LIBERO's own interpreter
+    assert 'os.environ["MUJOCO_GL"]' in (ROOT / "envs" / "libero.py").read_text()
+
+
 @pytest.mark.parametrize("package", OURS)
 def test_imports_point_down(package):
     bad = {}
-    for path in sorted((ROOT / package).glob("*.py")):
+    for path in sorted((ROOT / package).rglob("*.py")):
         rel = str(path.relative_to(ROOT))
         if package == "harness" and path.name.startswith("cli"):
             continue

@@ -5,17 +5,14 @@ every env, the smoke end-to-end probe (parquet + decoding strip, cached features
 from __future__ import annotations
 
 import json
-import os
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+import numpy as np
+import pytest
+import torch
 
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
-import torch  # noqa: E402
-
-from probes import features as F  # noqa: E402
-from probes.config import ProbeConfig  # noqa: E402
-from probes.probe import evaluate_probe, fit_probe, r2_score  # noqa: E402
+from probes import features as F
+from probes.config import ProbeConfig
+from probes.probe import evaluate_probe, fit_probe, r2_score
 
 torch.set_num_threads(1)
 

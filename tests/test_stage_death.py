@@ -199,7 +199,7 @@ def test_a_training_killed_by_sigkill_fails_its_cell_only_and_the_rerun_resumes(
     args = [sys.executable, "-m", "harness.cli", "run", "table1", "--preset", "smoke", "--env",
             "tworoom", "--method", "rwm", "--set", "train.max_steps=40", "--set",
             "train.val_every=10", "--workers", "1", "--runs", str(runs)]
-    env = {**os.environ, "MUJOCO_GL": "egl", "PYTHONUNBUFFERED": "1"}
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     kw = dict(stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
               cwd=Path(__file__).parent.parent)
     p = subprocess.Popen(args, start_new_session=True, **kw)

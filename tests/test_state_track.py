@@ -57,6 +57,19 @@ def test_table1_on_the_state_track(state_runs):
             assert "failure_strip" not in cell
 
 
+def test_the_results_describe_the_data_at_the_evaluated_goal_offset(state_runs):
+    """The dataset's provenance in a results folder (object motion, already-solved starts) is
+    the one for the run's ``eval.goal_offset``, not the collection's default."""
+    res = harness("run", "table1", *STATE, "--env", "tworoom", "--method", "random",
+                  "--workers", "1", "--runs", str(state_runs), "--set", "eval.goal_offset=20")
+    assert res.exit_code == 0, res.output
+    metas = [json.loads(p.read_text()) for p in (state_runs / "results").glob("*/meta.json")]
+    (meta,) = [m for m in metas if m["protocol"]["eval.goal_offset"] == 20]
+    (data,) = meta["datasets"].values()
+    assert data["provenance"]["goal_offset"] == 20
+    assert data["provenance"]["already_solved_pairs"] == 6 * (61 - 20)
+
+
 def test_typical_failures_are_spread_over_the_final_distances():
     from harness.evaluate import EpisodeResult, typical_failures
 

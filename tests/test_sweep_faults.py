@@ -259,7 +259,7 @@ def _harness_sweep(tmp_path: Path, steps: int, log: str, **popen) -> subprocess.
            str(tmp_path)]
     out = open(tmp_path / log, "w")
     return subprocess.Popen(cmd, cwd=ROOT, stdout=out, stderr=subprocess.STDOUT,
-                            env=dict(os.environ, MUJOCO_GL="egl"), **popen)
+                            **popen)
 
 
 def _h_spec(tmp_path: Path) -> tuple[str, str]:
