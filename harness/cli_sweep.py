@@ -33,7 +33,7 @@ def _dur(s: float | None, at_least: bool = False) -> str:
 
 
 class SweepView:
-    """``progress`` callback of :func:`sweeps.worker.run_sweep`: ``with SweepView() as view:
+    """``progress`` callback of :func:`sweeps.run.run_sweep`: ``with SweepView() as view:
     run_sweep(..., progress=view)``."""
 
     HEARTBEAT_S = 60.0
@@ -192,7 +192,7 @@ def exit_code(res) -> int:
 
 def run(**kwargs) -> int:
     """``harness sweep``: run the study with a live view, print the summary; the exit code."""
-    from sweeps.worker import run_sweep
+    from sweeps.run import run_sweep
 
     with SweepView() as view:
         res = run_sweep(**kwargs, progress=view)

@@ -21,6 +21,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from sweeps.counts import counts, trial_params
+
 
 @dataclass(frozen=True)
 class RunningTrial:
@@ -127,7 +129,6 @@ def snapshot(study, definition, n_target: int, workers: int, t0: float) -> Statu
     """The sweep's status now (``t0``: its ``time.perf_counter()`` at start)."""
     from optuna.trial import TrialState
 
-    from sweeps.worker import counts, trial_params
 
     trials = study.get_trials(deepcopy=False)
     c = counts(trials, definition.is_grid)

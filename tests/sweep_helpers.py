@@ -58,7 +58,7 @@ def grid_study(name: str = "faults"):
 
 def main(argv: list[str]) -> int:
     from harness.cli_sweep import exit_code
-    from sweeps.worker import run_sweep
+    from sweeps.run import run_sweep
 
     runs, storage, sleep_s = argv[0], argv[1], float(argv[2])
     heartbeat = (int(argv[3]), int(argv[4])) if len(argv) > 4 else None

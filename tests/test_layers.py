@@ -76,3 +76,42 @@ def test_reports_need_no_torch():
     heavy = {"torch", "lightning"}
     for path in sorted((ROOT / "reports").glob("*.py")):
         assert not _imports(path) & heavy, path
+
+
+
+def _module_graph() -> dict[str, set[str]]:
+    """Our modules and, for each, the modules of ours it imports (top level or in a function)."""
+    mods = {}
+    for p in _sources():
+        name = ".".join(p.relative_to(ROOT).with_suffix("").parts)
+        mods[name.removesuffix(".__init__")] = p
+    graph = {}
+    for m, p in mods.items():
+        names = set()
+        for node in ast.walk(ast.parse(p.read_text())):
+            if isinstance(node, ast.Import):
+                names |= {a.name for a in node.names}
+            elif isinstance(node, ast.ImportFrom) and node.module:
+                names |= {node.module} | {f"{node.module}.{a.name}" for a in node.names}
+        graph[m] = {n for n in names if n in mods and n != m}
+    return graph
+
+
+def test_no_import_circles():
+    """No module imports (even inside a function) one that imports it back, at any distance:
+    the import graph of our modules has no cycle."""
+    graph, state, cycles = _module_graph(), {}, []
+
+    def visit(m, path):
+        state[m] = "open"
+        for n in sorted(graph[m]):
+            if state.get(n) == "open":
+                cycles.append(path[path.index(n):] + [n])
+            elif n not in state:
+                visit(n, [*path, n])
+        state[m] = "done"
+
+    for m in sorted(graph):
+        if m not in state:
+            visit(m, [m])
+    assert not cycles, cycles

@@ -22,8 +22,10 @@ from pathlib import Path
 import pytest
 from sweep_helpers import SleepyObjective, grid_study
 
+from sweeps.counts import params_key
+from sweeps.liveness import _proc_stat, worker_alive, worker_identity
+from sweeps.run import run_sweep
 from sweeps.studies import Study
-from sweeps.worker import _proc_stat, params_key, run_sweep, worker_alive, worker_identity
 
 HELPER = Path(__file__).with_name("sweep_helpers.py")
 ROOT = Path(__file__).resolve().parent.parent

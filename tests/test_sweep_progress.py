@@ -9,7 +9,7 @@ from sweep_helpers import SleepyObjective, grid_study
 
 from harness.cli_sweep import SweepView
 from sweeps.progress import RunningTrial, Status, last_step, stage_fraction, trial_eta
-from sweeps.worker import run_sweep
+from sweeps.run import run_sweep
 
 
 def test_stage_progress_from_the_artifact_folder(tmp_path):

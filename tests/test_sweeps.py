@@ -118,8 +118,9 @@ def test_two_workers_then_resume_after_a_kill(tmp_path, backend):
     import optuna
     from optuna.trial import TrialState
 
+    from sweeps.counts import params_key
+    from sweeps.run import run_sweep
     from sweeps.storage import journal_path, open_storage
-    from sweeps.worker import params_key, run_sweep
 
     st = _grid_study()
     obj = CheapObjective(st)
@@ -144,7 +145,10 @@ def test_two_workers_then_resume_after_a_kill(tmp_path, backend):
     killed.set_user_attr("worker", {"host": socket.gethostname(), "pid": _dead_pid(),
                                     "start": "0"})
     if url:
-        store.record_heartbeat(killed._trial_id)
+        from sweeps.counts import trial_id
+
+        sid = store.get_study_id_from_name(study.study_name)
+        store.record_heartbeat(trial_id(store, sid, killed.number))
         time.sleep(kw["heartbeat"][1] + 1.5)  # its last heartbeat is older than the grace
     study.enqueue_trial(left[1])
     failed = study.ask()
@@ -169,7 +173,7 @@ def test_two_workers_then_resume_after_a_kill(tmp_path, backend):
 
 
 def test_changed_definition_is_refused(tmp_path):
-    from sweeps.worker import run_sweep
+    from sweeps.run import run_sweep
 
     st = _grid_study()
     run_sweep(st, preset="smoke", runs=tmp_path, objective=CheapObjective(st), n_trials=1)
@@ -182,7 +186,7 @@ def test_changed_definition_is_refused(tmp_path):
 def test_objective_in_process_reuses_the_model(tmp_path):
     from optuna.trial import TrialState
 
-    from sweeps.worker import run_sweep
+    from sweeps.run import run_sweep
 
     st = Study("hsmoke", ("tworoom",), {"plan.h": [5, 10]})
     res = run_sweep(st, preset="smoke", runs=tmp_path, workers=0, overrides=TINY)
