@@ -49,8 +49,8 @@ def bench_gpu(cfg: Config, *, runs: Path, device: str = "cuda", method: str = "r
     from harness.logs import quiet_libraries
     from harness.stages import collect, open_dataset
     from models.data import SegmentDataModule
+    from models.devices import device_label
     from models.methods import METHODS, load, module_class
-    from models.train import device_label
 
     quiet_libraries()
     dev = torch.device(device)

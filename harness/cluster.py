@@ -1,8 +1,8 @@
 """Cells on a cluster: each stage job of an experiment as a submitit job (Slurm, or submitit's
 local executor, which runs the same code path as subprocesses of this machine).
 
-:func:`run_jobs` is the cluster counterpart of ``harness.scheduler.run_jobs``: the same jobs
-(merged, checked by ``preflight``), the same dependency order (a job is submitted once its
+:class:`Submitit` is an executor of ``harness.scheduler.run_jobs``: the same jobs (merged,
+checked by ``preflight``), the same dependency order (a job is submitted once its
 inputs are complete: collect, then train, then evaluate or probe), and each job calls the same
 stage function (``harness.stages.run_stage``) that a local worker calls. The runs folder is the
 same content-addressed folder, on a filesystem shared by the submitting machine and the nodes,
@@ -25,8 +25,7 @@ from pathlib import Path
 
 from harness.config import from_dict, to_dict
 from harness.progress import console
-from harness.scheduler import Fatal, Job, fatal, merge, preflight, visible_gpus
-from harness.stages import is_done
+from harness.scheduler import Executor, Fatal, Job, Outcome, fatal, visible_gpus
 
 LAUNCHERS = ("local", "slurm", "submitit-local")
 """``harness run --launcher``: the local process pool (default), Slurm through submitit, or
@@ -169,67 +168,59 @@ def _gpus(opts: ClusterOptions) -> int:
     return 1 if visible_gpus() else 0
 
 
-def run_jobs(jobs: list[Job], runs: Path, opts: ClusterOptions, title: str = "jobs"
-             ) -> dict[str, str]:
-    """Run ``jobs`` (merged) as submitit jobs in dependency order; return the failures, job
-    label -> reason (as ``harness.scheduler.run_jobs``). Raises :class:`Fatal` (after
-    cancelling the jobs it submitted) for a damaged input, a full disk or a bad config."""
-    jobs = merge(jobs)
-    preflight(jobs, devices=opts.launcher != "slurm")  # the nodes have the GPUs, not this host
-    todo = [j for j in jobs if not is_done(j.kind, j.folder)]
-    done = {j.folder for j in jobs} - {j.folder for j in todo}
-    failed: dict = {}
-    labels = {j.folder: j.label() for j in jobs}
-    if not todo:
-        return {}
-    ex = executor(opts, runs)
-    gpus, per = visible_gpus(), _gpus(opts)
-    limit = opts.max_jobs
-    running: dict = {}  # submitit job -> Job
-    console.print(f"{title}: {len(todo)} job(s) to run through {opts.launcher} "
-                  f"(logs: {runs / 'submitit'})")
-    submitted = 0
-    try:
-        while todo or running:
-            for j in [j for j in todo if any(d in failed for d in j.deps)]:
-                failed[j.folder] = "dependency failed"
-                todo.remove(j)
-            for j in [j for j in todo if all(d in done for d in j.deps)]:
-                if len(running) >= limit:
-                    break
-                own = job_gpus(gpus, per, submitted) if opts.launcher != "slurm" else None
-                if own is not None:  # several GPUs here: each job its own (Slurm: its node's)
-                    ex.update_parameters(visible_gpus=own)
-                sj = ex.submit(stage_job, j.kind, to_dict(j.cfg), j.method, j.seed, str(runs),
-                               _cpus(opts))
-                submitted += 1
-                running[sj] = j
-                todo.remove(j)
-                console.print(f"submitted {j.label()} (job {sj.job_id})")
-            if not running:
-                for j in todo:
-                    failed[j.folder] = "unmet dependency"
-                break
-            time.sleep(opts.poll_s)
-            for sj in [sj for sj in running if sj.done()]:
-                j = running.pop(sj)
-                res = _outcome(sj)
-                if res.get("ok"):
-                    done.add(j.folder)
-                    console.print(f"done {j.label()} in {res.get('wall_s')} s")
-                    continue
-                if res.get("fatal"):
-                    raise Fatal(res["error"])
-                failed[j.folder] = res["error"]
-                console.print(f"[red]failed[/red] {j.label()}: {res['error']}")
-    except BaseException:  # interrupted, or a fatal error: cancel what is still running
-        for sj in running:
+class Submitit(Executor):
+    """Each job as a submitit job (:func:`stage_job`), at most ``opts.max_jobs`` at once, for
+    the one loop of ``harness.scheduler.run_jobs``. Stopping the run cancels the jobs it
+    submitted."""
+
+    def __init__(self, opts: ClusterOptions):
+        self.opts = opts
+        self.slots = opts.max_jobs
+        self.checks_devices = opts.launcher != "slurm"  # the nodes have the GPUs, not this host
+        self.jobs: dict = {}  # submitit job -> Job
+        self.submitted = 0
+
+    def open(self, todo: list[Job], runs: Path) -> None:
+        self.runs = Path(runs)
+        self.ex = executor(self.opts, self.runs)
+        self.gpus, self.per = visible_gpus(), _gpus(self.opts)
+        console.print(f"{len(todo)} job(s) to run through {self.opts.launcher} "
+                      f"(logs: {self.runs / 'submitit'})")
+
+    def start(self, job: Job) -> None:
+        own = job_gpus(self.gpus, self.per, self.submitted) \
+            if self.opts.launcher != "slurm" else None
+        if own is not None:  # several GPUs here: each job its own (Slurm: its node's)
+            self.ex.update_parameters(visible_gpus=own)
+        sj = self.ex.submit(stage_job, job.kind, to_dict(job.cfg), job.method, job.seed,
+                            str(self.runs), _cpus(self.opts))
+        self.submitted += 1
+        self.jobs[sj] = job
+        console.print(f"submitted {job.label()} (job {sj.job_id})")
+
+    def running(self) -> list[Job]:
+        return list(self.jobs.values())
+
+    def wait(self) -> list[tuple[Job, Outcome]]:
+        time.sleep(self.opts.poll_s)
+        ended = []
+        for sj in [sj for sj in self.jobs if sj.done()]:
+            j = self.jobs.pop(sj)
+            res = _outcome(sj)
+            if res.get("ok"):
+                console.print(f"done {j.label()} in {res.get('wall_s')} s")
+                ended.append((j, Outcome(True, wall_s=res.get("wall_s"))))
+            else:
+                ended.append((j, Outcome(False, error=res["error"],
+                                         fatal=Fatal(res["error"]) if res.get("fatal") else None)))
+        return ended
+
+    def stop(self) -> None:
+        for sj in self.jobs:
             try:
                 sj.cancel(check=False)
             except Exception as e:  # noqa: BLE001 - best effort on the way out
                 print(f"could not cancel job {sj.job_id}: {e}", file=sys.stderr)
-        raise
-    return {labels[f]: msg for f, msg in failed.items()}
 
 
 def _outcome(sj) -> dict:

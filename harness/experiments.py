@@ -285,12 +285,12 @@ def run(p: Plan, runs: Path, workers: int = 2, cluster=None) -> Path:
 
     t0 = time.perf_counter()
     title = f"{p.spec.name} ({p.preset})"
+    ex = None
     if cluster is not None:
-        from harness.cluster import run_jobs as run_cluster_jobs
+        from harness.cluster import Submitit
 
-        failures = run_cluster_jobs(p.jobs, runs, cluster, title)
-    else:
-        failures = run_jobs(p.jobs, runs, workers, title)
+        ex = Submitit(cluster)
+    failures = run_jobs(p.jobs, runs, workers, title, executor=ex)
     tag_keys = sorted({o.split("=", 1)[0] for extra in p.spec.tags.values() for o in extra})
     p.out.mkdir(parents=True, exist_ok=True)
     frames, cells, datasets = [], {}, {}

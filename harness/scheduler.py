@@ -24,6 +24,7 @@ the same way.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import pickle
 import signal
@@ -345,7 +346,8 @@ def preflight(jobs: list[Job], devices: bool = True) -> None:
     :class:`Fatal` naming the damaged file or the missing device."""
     from envs import ENVS
     from envs.dataset import TrajectoryDataset
-    from models.train import CheckpointError, check_devices, read_checkpoint
+    from models.checkpoints import CheckpointError, read_checkpoint
+    from models.devices import check_devices
 
     if devices:
         for j in jobs:
@@ -371,96 +373,212 @@ def preflight(jobs: list[Job], devices: bool = True) -> None:
                         "anew") from None
 
 
-def run_jobs(jobs: list[Job], runs: Path, workers: int = 0, title: str = "jobs"
-             ) -> dict[str, str]:
-    """Run ``jobs`` (merged) in dependency order; return the failures, job label -> reason.
-    Raises :class:`Fatal` (the run stops) for a damaged input, a full disk or a bad config."""
-    jobs = merge(jobs)
-    preflight(jobs)
-    todo = chain_first([j for j in jobs if not is_done(j.kind, j.folder)])
-    done = {j.folder for j in jobs} - {j.folder for j in todo}
-    failed: dict[Path, str] = {}
-    labels = {j.folder: j.label() for j in jobs}
-    if workers <= 0:
-        for j in todo:
-            if any(d in failed for d in j.deps):
-                failed[j.folder] = "dependency failed"
-                continue
-            try:
-                run_stage(j.kind, j.cfg, j.method, j.seed, Path(runs))
-            except Exception as e:  # recorded per job; the caller reports it
-                if (f := fatal(e)) is not None:
-                    raise f from None
-                failed[j.folder] = _error(e)
-        return {labels[f]: msg for f, msg in failed.items()}
-    slots = _gpu_slots(todo, workers)  # several GPUs visible: one (or train.devices) per worker
-    procs: list[_Worker | None] = [None] * workers
-    with Bar(title, len(todo)) as bar:
+@dataclass(frozen=True)
+class Outcome:
+    """How a job ended: ``ok`` (with its wall time), or failed with ``error`` (one line); a
+    ``fatal`` error stops the run; ``interrupt`` is the KeyboardInterrupt of a stage that was
+    asked to stop (SIGTERM)."""
+
+    ok: bool
+    wall_s: float | None = None
+    error: str = ""
+    fatal: Fatal | None = None
+    interrupt: KeyboardInterrupt | None = None
+
+
+def _outcome_of(e: BaseException) -> Outcome:
+    if isinstance(e, KeyboardInterrupt):
+        return Outcome(False, error="interrupted", interrupt=e)
+    return Outcome(False, error=_error(e), fatal=fatal(e))
+
+
+class Executor:
+    """Where jobs run, behind the one loop of :func:`run_jobs` (which decides what runs when,
+    records failures and stops on a fatal error): :class:`InProcess` here, one job at a time;
+    :class:`StagePool`, spawned stage processes; ``harness.cluster.Submitit``, submitit jobs on
+    Slurm or local processes. ``slots`` jobs run at once; ``verbose`` executors print each
+    failure as it happens (the in-process callers report the failures themselves)."""
+
+    slots = 1
+    verbose = True
+    checks_devices = True
+    """Whether :func:`preflight` checks this machine's devices (not where jobs run elsewhere)."""
+
+    def open(self, todo: list[Job], runs: Path) -> None:
+        """Before the first job (``todo``: every job still to run)."""
+
+    def start(self, job: Job) -> None:
+        raise NotImplementedError
+
+    def running(self) -> list[Job]:
+        raise NotImplementedError
+
+    def wait(self) -> list[tuple[Job, Outcome]]:
+        """The jobs that ended since the last call (waits a little when none has)."""
+        raise NotImplementedError
+
+    def stop(self) -> None:
+        """The run stops (interrupted, or a fatal error): stop what is running, promptly."""
+
+    def close(self) -> None:
+        """The run is over: release the workers."""
+
+
+class InProcess(Executor):
+    """Each job in this process when it starts (the single-cell commands, the sweeps' trials).
+    ``on_start(job)`` and ``on_end(job, outcome)``, if given, see each job begin and end."""
+
+    verbose = False
+
+    def __init__(self, on_start=None, on_end=None):
+        self.on_start, self.on_end = on_start, on_end
+        self.runs: Path | None = None
+        self._ended: list[tuple[Job, Outcome]] = []
+
+    def open(self, todo: list[Job], runs: Path) -> None:
+        self.runs = Path(runs)
+
+    def start(self, job: Job) -> None:
+        if self.on_start is not None:
+            self.on_start(job)
+        t0 = time.perf_counter()
         try:
-            _run_workers(procs, slots, todo, done, failed, bar, runs)
-        except BaseException:  # interrupted, or a fatal error: stop the workers now
-            stop_processes([w.proc for w in procs if w is not None])
-            raise
-        _close(procs)
-    return {labels[f]: msg for f, msg in failed.items()}
+            run_stage(job.kind, job.cfg, job.method, job.seed, self.runs)
+            out = Outcome(True, wall_s=round(time.perf_counter() - t0, 1))
+        except Exception as e:  # recorded per job by the loop
+            out = _outcome_of(e)
+        if self.on_end is not None:
+            self.on_end(job, out)
+        self._ended.append((job, out))
+
+    def running(self) -> list[Job]:
+        return [j for j, _ in self._ended]
+
+    def wait(self) -> list[tuple[Job, Outcome]]:
+        ended, self._ended = self._ended, []
+        return ended
 
 
-def _run_workers(procs: list, slots: list[str | None], todo: list[Job], done: set,
-                 failed: dict, bar, runs: Path) -> None:
-    """Run ``todo`` on the stage processes ``procs`` (started on first use, and again after one
-    died), each job once its inputs are done; record each failure in ``failed``."""
-    ctx = get_context("spawn")
-    finished = 0
+class StagePool(Executor):
+    """``workers`` spawned stage processes, one job each at a time (one torch thread), each with
+    its own GPUs when several are visible; a process that dies fails its job only (one line:
+    the signal, and for SIGKILL the peak memory seen) and a fresh one takes its place."""
 
-    def busy() -> list[_Worker]:
-        return [w for w in procs if w is not None and w.job is not None]
+    def __init__(self, workers: int):
+        self.slots = workers
+        self.procs: list[_Worker | None] = [None] * workers
+        self.gpus: list[str | None] = [None] * workers
+        self.ctx = get_context("spawn")
+        self.runs: Path | None = None
 
-    while todo or busy():
-        for j in [j for j in todo if any(d in failed for d in j.deps)]:
-            failed[j.folder] = "dependency failed"
-            todo.remove(j)
-            finished += 1
-        for j in [j for j in todo if all(d in done for d in j.deps)]:
-            free = [i for i, w in enumerate(procs) if w is None or w.job is None]
-            if not free:
-                break
-            i = free[0]
-            if procs[i] is None or not procs[i].proc.is_alive():
-                if procs[i] is not None:
-                    procs[i].proc.join(1)
-                procs[i] = _Worker(ctx, slots[i])
-            procs[i].submit(j, runs)
-            todo.remove(j)
-        running = busy()
-        if not running:
-            for j in todo:  # nothing runnable: a dependency outside the job list
-                failed[j.folder] = "unmet dependency"
-            break
-        bar.update(finished, info=", ".join(w.job.label() for w in running))
-        ready = set(connection.wait([w.conn for w in running] + [w.proc.sentinel for w in running],
+    def open(self, todo: list[Job], runs: Path) -> None:
+        self.runs = Path(runs)
+        self.gpus = _gpu_slots(todo, self.slots)  # several GPUs: one (or train.devices) each
+
+    def _busy(self) -> list[_Worker]:
+        return [w for w in self.procs if w is not None and w.job is not None]
+
+    def start(self, job: Job) -> None:
+        i = next(i for i, w in enumerate(self.procs) if w is None or w.job is None)
+        w = self.procs[i]
+        if w is None or not w.proc.is_alive():
+            if w is not None:
+                w.proc.join(1)
+            self.procs[i] = w = _Worker(self.ctx, self.gpus[i])
+        w.submit(job, self.runs)
+
+    def running(self) -> list[Job]:
+        return [w.job for w in self._busy()]
+
+    def wait(self) -> list[tuple[Job, Outcome]]:
+        busy = self._busy()
+        ready = set(connection.wait([w.conn for w in busy] + [w.proc.sentinel for w in busy],
                                     timeout=_SAMPLE_S))
-        for w in running:
+        ended = []
+        for w in busy:
             if w.conn not in ready and w.proc.sentinel not in ready:
                 w.sample()
                 continue
             j, w.job = w.job, None
-            finished += 1
             what, value = w.result()
             if what == "ok":
-                done.add(j.folder)
+                ended.append((j, Outcome(True, wall_s=value)))
             elif what == "died":  # the OOM killer, kill -9, a segfault: this job only
-                failed[j.folder] = died(value, w.peak)
-                console.print(f"[red]failed[/red] {j.label()}: {failed[j.folder]}", soft_wrap=True)
+                ended.append((j, Outcome(False, error=died(value, w.peak))))
                 w.conn.close()
-                procs[procs.index(w)] = None  # a fresh process for the next job
-            elif isinstance(value, KeyboardInterrupt):  # SIGTERM to the stage process
-                raise value
-            else:  # recorded per cell; the table marks it
-                if (f := fatal(value)) is not None:
-                    raise f from None
-                failed[j.folder] = _error(value)
-                console.print(f"[red]failed[/red] {j.label()}: {value}", soft_wrap=True)
-        bar.update(finished, info=", ".join(w.job.label() for w in busy()))
+                self.procs[self.procs.index(w)] = None  # a fresh process for the next job
+            else:
+                ended.append((j, _outcome_of(value)))
+        return ended
+
+    def stop(self) -> None:
+        stop_processes([w.proc for w in self.procs if w is not None])
+
+    def close(self) -> None:
+        _close(self.procs)
+
+
+def run_jobs(jobs: list[Job], runs: Path, workers: int = 0, title: str = "jobs", *,
+             executor: Executor | None = None) -> dict[str, str]:
+    """Run ``jobs`` (merged) in dependency order, the longest chain first, each once its inputs
+    are done, on ``executor`` (default: :class:`StagePool` of ``workers`` processes, or
+    :class:`InProcess` with ``workers=0``); return the failures, job label -> reason (a job
+    whose input failed: "dependency failed"). Before any job starts, :func:`preflight` checks
+    the inputs that exist. Raises :class:`Fatal` (the run stops, its executor stopped) for a
+    damaged input, a full disk or a bad config; Ctrl-C or SIGTERM stop it the same way."""
+    ex = executor or (StagePool(workers) if workers > 0 else InProcess())
+    jobs = merge(jobs)
+    preflight(jobs, devices=ex.checks_devices)
+    todo = chain_first([j for j in jobs if not is_done(j.kind, j.folder)])
+    done = {j.folder for j in jobs} - {j.folder for j in todo}
+    failed: dict[Path, str] = {}
+    labels = {j.folder: j.label() for j in jobs}
+    if not todo:
+        return {}
+    ex.open(list(todo), Path(runs))
+    bar = Bar(title, len(todo)) if ex.verbose else contextlib.nullcontext()
+    finished = 0
+
+    def show():
+        if ex.verbose:
+            bar.update(finished, info=", ".join(j.label() for j in ex.running()))
+
+    with bar:
+        try:
+            while todo or ex.running():
+                for j in [j for j in todo if any(d in failed for d in j.deps)]:
+                    failed[j.folder] = "dependency failed"
+                    todo.remove(j)
+                    finished += 1
+                for j in [j for j in todo if all(d in done for d in j.deps)]:
+                    if len(ex.running()) >= ex.slots:
+                        break
+                    todo.remove(j)
+                    ex.start(j)
+                if not ex.running():
+                    for j in todo:  # nothing runnable: a dependency outside the job list
+                        failed[j.folder] = "unmet dependency"
+                    break
+                show()
+                for j, out in ex.wait():
+                    finished += 1
+                    if out.ok:
+                        done.add(j.folder)
+                        continue
+                    if out.interrupt is not None:  # SIGTERM to the stage: the run stops
+                        raise out.interrupt
+                    if out.fatal is not None:
+                        raise out.fatal from None
+                    failed[j.folder] = out.error
+                    if ex.verbose:
+                        console.print(f"[red]failed[/red] {j.label()}: {out.error}",
+                                      soft_wrap=True)
+                show()
+        except BaseException:  # interrupted, or a fatal error: stop the workers now
+            ex.stop()
+            raise
+        ex.close()
+    return {labels[f]: msg for f, msg in failed.items()}
 
 
 def _close(procs: list) -> None:
@@ -484,11 +602,13 @@ class StageFailed(RuntimeError):
     """A cell run in-process could not be built; the message lists the failed jobs."""
 
 
-def build(cfg: Config, method: str, seed: int, runs: Path, final: str) -> Path:
-    """Build one cell's ``final`` artifact and its inputs in this process; return its folder.
-    Raises :class:`StageFailed` naming what failed."""
+def build(cfg: Config, method: str, seed: int, runs: Path, final: str, *, on_start=None,
+          on_end=None) -> Path:
+    """Build one cell's ``final`` artifact and its inputs in this process (:class:`InProcess`,
+    whose ``on_start``/``on_end`` see each stage); return its folder. Raises
+    :class:`StageFailed` naming what failed."""
     jobs = cell_jobs(cfg, method, seed, runs, final)
-    failures = run_jobs(jobs, runs, workers=0)
+    failures = run_jobs(jobs, runs, executor=InProcess(on_start, on_end))
     if failures:
         raise StageFailed("; ".join(f"{k}: {v}" for k, v in failures.items()))
     return jobs[-1].folder

@@ -28,6 +28,7 @@ from harness.runs import (
     features_path,
     model_dir,
     probe_dir,
+    probe_key,
     provenance,
 )
 
@@ -121,9 +122,10 @@ def evaluate(cfg: Config, method: str, seed: int, runs: Path) -> Path:
         typical_failures,
         write_strip,
     )
+    from models.checkpoints import load_module
+    from models.devices import device_label, run_device
     from models.methods import METHODS, load
     from models.planners import reference_planner
-    from models.train import device_label, load_module, run_device
 
     out = eval_dir(cfg, method, seed, runs)
     if is_done("eval", out):
@@ -213,7 +215,7 @@ def evaluate(cfg: Config, method: str, seed: int, runs: Path) -> Path:
 def probe(cfg: Config, method: str, seed: int, runs: Path) -> Path:
     """Probe the frozen encoder of a trained model on its dataset; return the folder holding
     ``probes.parquet`` and ``decode.png``."""
-    from models.train import device_label, run_device
+    from models.devices import device_label, run_device
     from probes.run import probe as probe_model
 
     out = probe_dir(cfg, method, seed, runs)
@@ -234,7 +236,8 @@ def probe(cfg: Config, method: str, seed: int, runs: Path) -> Path:
                                         ("train_seed", seed))):
             df.insert(i, col, val)
         df["preset"] = cfg.preset
-        for k, v in provenance(out.name.rsplit("-", 1)[-1], device_label(device)).items():
+        h = stable_hash(probe_key(cfg, method, seed))
+        for k, v in provenance(h, device_label(device)).items():
             df[k] = v
         write_parquet(df, out / "probes.parquet")
         write_json(out / "status.json", {"state": "done", "rows": len(df)})

@@ -2,7 +2,7 @@
 method (``rwm``, ``lewm``, ``gcidm``), optimisation (``train``) and planning (``plan``).
 
 A checkpoint stores the sections its module was built from as plain dicts and validates them
-with these classes when it is loaded (``models.train.load_module``), without the harness.
+with these classes when it is loaded (``models.checkpoints.load_module``), without the harness.
 """
 
 from __future__ import annotations

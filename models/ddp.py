@@ -19,9 +19,10 @@ def main(path: str) -> int:
     from envs.files import read_json
     from envs.procs import interrupt_on_sigterm, last_signal, stop_with_parent
     from models.config import ModelConfig, TrainConfig
+    from models.devices import ddp_rank
     from models.methods import load
     from models.methods import method as method_spec
-    from models.train import _rank, train
+    from models.train import train
 
     interrupt_on_sigterm()  # until training installs its stop-at-step-end handlers
     # rank 0 dies with the stage that launched it, the other ranks with rank 0: no rank outlives
@@ -36,7 +37,7 @@ def main(path: str) -> int:
               section=section, train=parse(TrainConfig, a["train"], "train"), seed=a["seed"],
               trains_on=a["trains_on"], ddp_process=True)
     except KeyboardInterrupt:
-        return 0 if _rank() else 128 + last_signal()
+        return 0 if ddp_rank() else 128 + last_signal()
     return 0
 
 

@@ -148,7 +148,7 @@ class GCIDMModule(GoalIDMBase):
         """The GC-IDM module to train: the finished LeWM run ``trains_on`` loaded, frozen and
         copied inside (the action statistics, set by ``train``, are those of the same dataset
         as LeWM's)."""
-        from models.train import load_module
+        from models.checkpoints import load_module
 
         if trains_on is None:
             raise ValueError("GC-IDM trains on a finished LeWM run; none given")

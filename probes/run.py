@@ -127,7 +127,7 @@ def probe(pcfg: ProbeConfig, run_dir: Path, ds, out: Path, *, seed: int, feature
     """Probe the encoder of the finished run ``run_dir`` on ``ds``: the tidy rows, with the
     probe settings; writes ``decode.png`` and ``decode.json`` into ``out``. The encoder runs on
     ``device`` (default: the CPU), ``progress(done, total)`` follows the encoding."""
-    from models.train import load_module
+    from models.checkpoints import load_module
     from probes.decode import decode_strip
 
     run_dir, out = Path(run_dir), Path(out)

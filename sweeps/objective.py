@@ -81,7 +81,7 @@ class Objective:
         for i, seed in enumerate(seeds):
             srs = []
             for env, cfg in cfgs.items():
-                edir = progress.build(cell_jobs(cfg, method, seed, runs, "eval"), runs)
+                edir = progress.build(cfg, method, seed, runs)
                 mdir = model_dir(cfg, method, seed, runs)
                 sr, sr_hard = cell_sr(pd.read_parquet(edir / "episodes.parquet",
                                                       columns=["eval_seed", "success", "hard"]))
@@ -102,36 +102,32 @@ class Objective:
 
 
 class _StageLog:
-    """Builds a cell's jobs in this process, one stage at a time (what
-    ``harness.scheduler.build`` does), and tells the trial which stage runs and how long each
-    took (the ``stage`` and ``stage_s`` user attrs)."""
+    """Tells the trial which stage of a cell runs and how long each took (the ``stage`` and
+    ``stage_s`` user attrs) while ``harness.scheduler.build`` builds the cell in this process
+    (the same loop, pre-run checks and executor interface as ``harness run``)."""
 
     def __init__(self, trial, plan):
         self.trial = trial
         self.index = {j.folder: i for i, j in enumerate(plan)}
         self.times: list[tuple[str, float]] = []
 
-    def build(self, jobs, runs: Path) -> Path:
-        from harness.scheduler import StageFailed
-        from harness.stages import is_done, run_stage
+    def started(self, j) -> None:
+        c = j.cfg
+        self.trial.set_user_attr("stage", {
+            "label": j.label(), "kind": j.kind, "folder": str(j.folder),
+            "index": self.index.get(j.folder, 0), "started": time.time(),
+            "steps": c.train.max_steps if j.kind == "train" and c.train.epochs == 0 else None,
+            "seeds": len(c.eval.eval_seeds) if j.kind == "eval" else None})
 
-        for j in jobs:
-            if is_done(j.kind, j.folder):
-                continue
-            c = j.cfg
-            self.trial.set_user_attr("stage", {
-                "label": j.label(), "kind": j.kind, "folder": str(j.folder),
-                "index": self.index.get(j.folder, 0), "started": time.time(),
-                "steps": c.train.max_steps if j.kind == "train" and c.train.epochs == 0
-                else None, "seeds": len(c.eval.eval_seeds) if j.kind == "eval" else None})
-            t0 = time.perf_counter()
-            try:
-                run_stage(j.kind, c, j.method, j.seed, runs)
-            except Exception as e:
-                raise StageFailed(f"{j.label()}: {type(e).__name__}: {e}") from e
-            self.times.append((j.kind, round(time.perf_counter() - t0, 1)))
+    def ended(self, j, outcome) -> None:
+        if outcome.ok:
+            self.times.append((j.kind, outcome.wall_s))
             self.trial.set_user_attr("stage_s", self.times)
-        return jobs[-1].folder
+
+    def build(self, cfg: Config, method: str, seed: int, runs: Path) -> Path:
+        from harness.scheduler import build
+
+        return build(cfg, method, seed, runs, "eval", on_start=self.started, on_end=self.ended)
 
 
 def make_objective(study: Study, preset: str, envs, runs: Path, overrides=()) -> Objective:

@@ -126,7 +126,7 @@ def test_train_and_evaluate_smoke(method, smoke_model, smoke_cfg, smoke_runs):
 def test_gcidm_checkpoint_is_self_contained(smoke_model, tmp_path):
     import shutil
 
-    from models.train import load_module
+    from models.checkpoints import load_module
 
     lewm_run = smoke_model("tworoom", "lewm")
     run = smoke_model("tworoom", "gcidm")

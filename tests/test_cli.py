@@ -101,7 +101,7 @@ def test_paper_vit_tiny_through_the_training_step(tmp_path):
                       *[a for o in tiny for a in ("--set", o)]))
     assert "tworoom rwm seed 0: 2 steps" in out
     run = next(p for p in (tmp_path / "models").iterdir() if p.is_dir())
-    from models.train import load_module
+    from models.checkpoints import load_module
 
     module = load_module(run)
     assert module.mcfg.encoder == "vit_tiny" and module.mcfg.latent_dim == 192

@@ -143,7 +143,7 @@ def test_the_model_is_the_final_step_when_val_every_does_not_divide_it(tmp_path,
 
 
 def test_a_truncated_model_checkpoint_is_one_line(tmp_path, smoke_model):
-    from models.train import CheckpointError, load_module
+    from models.checkpoints import CheckpointError, load_module
 
     run = tmp_path / "run"
     shutil.copytree(smoke_model("tworoom", "rwm"), run)

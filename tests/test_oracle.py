@@ -25,8 +25,8 @@ def test_oracle_trains_and_plans_through_the_pipeline(smoke_model, smoke_cfg, sm
 
     from envs.files import read_json
     from harness.stages import evaluate, open_dataset
+    from models.checkpoints import load_module
     from models.methods import load, method
-    from models.train import load_module
 
     cfg = smoke_cfg("tworoom")
     run = smoke_model("tworoom", "oracle")

@@ -171,7 +171,7 @@ def test_checkpoint_stores_its_config_and_loads_without_the_harness(smoke_model)
     hp = ck["hyper_parameters"]
     assert set(hp) >= {"model", "rwm", "train"} and hp["rwm"]["segment"] == 3
     assert "sigreg_weight" not in hp["rwm"] and "lambda_enc" not in hp["model"]
-    code = ("import sys; from models.train import load_module; "
+    code = ("import sys; from models.checkpoints import load_module; "
             f"m = load_module({str(run)!r}); "
             "print(type(m).__name__, m.cfg.segment, "
             "sorted(k for k in sys.modules if k.split('.')[0] in ('harness', 'sweeps', "

@@ -87,7 +87,7 @@ def test_ddp_with_two_cpu_processes(tmp_path, smoke_cfg, smoke_dataset):
     processes; the run folder is complete and written once, the model loads and its weights
     are finite (about 40 s: two fresh interpreters)."""
     from envs.files import read_json
-    from models.train import load_module
+    from models.checkpoints import load_module
 
     cfg, ds = smoke_cfg("tworoom"), smoke_dataset("tworoom")
     out = _train(cfg, ds, tmp_path / "run", accelerator="cpu", devices=2, strategy="ddp")
@@ -167,7 +167,7 @@ def test_evaluation_runs_on_the_device_the_model_trained_on(tmp_path, monkeypatc
     """``run_device``: a model trained on a GPU is evaluated (and probed) on this machine's GPU
     when it has one, on the CPU otherwise; a CPU-trained model on the CPU."""
     from envs.files import write_json
-    from models.train import run_device
+    from models.devices import run_device
 
     write_json(tmp_path / "summary.json", {"device_type": "cuda"})
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)

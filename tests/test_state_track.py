@@ -86,7 +86,7 @@ def test_typical_failures_are_spread_over_the_final_distances():
 def test_learned_methods_read_probe_states(state_runs, method):
     from harness.config import make_config
     from harness.runs import model_dir
-    from models.train import load_module
+    from models.checkpoints import load_module
 
     cfg = make_config("state_smoke", "tworoom")
     run = model_dir(cfg, method, 0, state_runs)
