@@ -170,10 +170,10 @@ def _run_experiment(name: str, root: Path, workers: int, cluster=None, **kw) -> 
     if rs.usable:
         for t in tables.experiment_tables(rs.experiment, rs.df, published=False, meta=rs.meta):
             typer.echo(tables.to_text(t))
-    failures = rs.meta.get("failures") or {}
+    failures = rs.meta["failures"]
     for k, v in failures.items():
         typer.echo(f"failed cell {k}: {v}", err=True)
-    typer.echo(f"results: {out / rs.meta['rows']} ({rs.meta.get('wall_s')} s)")
+    typer.echo(f"results: {out / rs.meta['rows']} ({rs.meta['wall_s']} s)")
     if failures:
         fail(f"{len(failures)} job(s) failed (listed above); completed cells are kept", code=1)
     return out

@@ -11,11 +11,13 @@ built once), :func:`run` runs them and writes the results folder::
         strips/<cell>.png                   the episode (or decoding) strip of each cell
         strips/<cell>-failures.png          an evaluation cell's typical failures (start, end,
                                             goal), where it has failures
-        meta.json                           the contract the report reads (RESULTS_SCHEMA)
+        meta.json                           the contract the report reads (``reports.schema``)
 
-``meta.json`` holds ``schema_version``, the experiment, preset, envs, methods, seeds, tags and
-overrides, the protocol fields, the resolved config of every cell (by cell id), the strip paths
-(relative to the results folder), the failures and the wall time.
+``meta.json`` follows ``reports.schema.ResultsMeta``: ``schema_version``, the experiment,
+preset, envs, methods, seeds, tags and overrides, the protocol fields, the resolved config of
+every cell (by cell id), the strip paths (relative to the results folder), the datasets, the
+failures and the wall time. The rows have at least ``reports.schema.ROW_COLUMNS`` of their
+stage.
 
 To add an experiment, add an :class:`Experiment` to :data:`EXPERIMENTS`; to add a method, add it
 to ``models.methods`` (the experiments pick up every learned method by default).
@@ -35,9 +37,7 @@ from harness.config import Config, ConfigError, apply_overrides, make_config, to
 from harness.runs import dataset_dir, model_dir, suffixed
 from harness.scheduler import Job, cell_jobs, merge, run_jobs
 from models.methods import METHODS, REFERENCES
-
-RESULTS_SCHEMA = 1
-"""Version of the results folder's layout and ``meta.json`` (bump on a breaking change)."""
+from reports.schema import results_meta
 
 LOSS_SETS: dict[str, tuple[bool, bool, bool]] = {
     "int": (True, False, False),
@@ -323,12 +323,11 @@ def run(p: Plan, runs: Path, workers: int = 2, cluster=None) -> Path:
         cells[c.id] = entry
     full = pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()
     write_parquet(full, p.out / p.spec.rows_file)
-    write_json(p.out / "meta.json", {
-        "schema_version": RESULTS_SCHEMA, "experiment": p.spec.name,
-        "description": p.spec.description, "preset": p.preset, "stage": p.spec.stage,
-        "rows": p.spec.rows_file, "envs": p.envs, "methods": p.methods, "seeds": p.seeds,
-        "tags": {t: list(o) for t, o in p.spec.tags.items()}, "overrides": p.overrides,
-        "protocol": _protocol(p), "cells": cells, "datasets": datasets, "failures": failures,
-        "wall_s": round(time.perf_counter() - t0, 1),
-        "created": time.strftime("%Y-%m-%dT%H:%M:%S")})
+    write_json(p.out / "meta.json", results_meta(
+        experiment=p.spec.name, description=p.spec.description, preset=p.preset,
+        stage=p.spec.stage, rows=p.spec.rows_file, envs=p.envs, methods=p.methods,
+        seeds=p.seeds, tags={t: list(o) for t, o in p.spec.tags.items()},
+        overrides=p.overrides, protocol=_protocol(p), cells=cells, datasets=datasets,
+        failures=failures, wall_s=round(time.perf_counter() - t0, 1),
+        created=time.strftime("%Y-%m-%dT%H:%M:%S")))
     return p.out

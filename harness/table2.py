@@ -321,7 +321,7 @@ def run(preset: str = "quick", runs: Path = Path("runs"), *, methods: list[str] 
     from envs.files import read_json, write_json, write_parquet
     from envs.libero import stop_workers, unavailable_reason
     from harness.config import to_dict
-    from harness.experiments import RESULTS_SCHEMA
+    from reports.schema import results_meta
 
     cfg = make_config(preset, overrides)
     methods = list(methods or METHODS)
@@ -391,26 +391,24 @@ def run(preset: str = "quick", runs: Path = Path("runs"), *, methods: list[str] 
     write_parquet(full, out / "episodes.parquet")
     keep = ("env", "policy", "episodes", "episode_steps", "env_steps", "resolution",
             "render_every", "collect_wall_s", "content_hash", "provenance", "demo_success")
-    write_json(out / "meta.json", {
-        "schema_version": RESULTS_SCHEMA, "experiment": EXPERIMENT,
-        "description": "Table 2: LIBERO-Goal per-task SR of RWM (delta predictor, proprio "
-                       "fusion, task conditioning) and a behaviour-cloning reference",
-        "preset": cfg.preset, "stage": "eval", "rows": "episodes.parquet",
-        "envs": ["libero_goal"], "methods": methods, "seeds": list(cfg.eval.train_seeds),
-        "tags": {"": []}, "overrides": list(overrides),
-        "protocol": {"eval.episodes": cfg.eval.episodes, "eval.max_steps": cfg.eval.max_steps,
-                     "eval.wait_steps": cfg.eval.wait_steps, "eval.h": cfg.eval.h,
-                     "eval.eval_seeds": list(cfg.eval.eval_seeds),
-                     "eval.tasks": list(cfg.eval.tasks),
-                     "init_states": f"LIBERO's init states {cfg.data.init_split}..49 (the "
-                                    "demonstrations start from the others)",
-                     "train_seeds": list(cfg.eval.train_seeds),
-                     "success": "LIBERO's checker of the task's BDDL goal, any step"},
-        "comparability": NOT_COMPARABLE,
-        "cells": cells, "datasets": {str(data.relative_to(runs)): {
+    write_json(out / "meta.json", results_meta(
+        experiment=EXPERIMENT,
+        description="Table 2: LIBERO-Goal per-task SR of RWM (delta predictor, proprio "
+                    "fusion, task conditioning) and a behaviour-cloning reference",
+        preset=cfg.preset, stage="eval", rows="episodes.parquet", envs=["libero_goal"],
+        methods=methods, seeds=list(cfg.eval.train_seeds), tags={"": []},
+        overrides=list(overrides),
+        protocol={"eval.episodes": cfg.eval.episodes, "eval.max_steps": cfg.eval.max_steps,
+                  "eval.wait_steps": cfg.eval.wait_steps, "eval.h": cfg.eval.h,
+                  "eval.eval_seeds": list(cfg.eval.eval_seeds),
+                  "eval.tasks": list(cfg.eval.tasks),
+                  "init_states": f"LIBERO's init states {cfg.data.init_split}..49 (the "
+                                 "demonstrations start from the others)",
+                  "train_seeds": list(cfg.eval.train_seeds),
+                  "success": "LIBERO's checker of the task's BDDL goal, any step"},
+        comparability=NOT_COMPARABLE, cells=cells, datasets={str(data.relative_to(runs)): {
             k: manifest[k] for k in keep if k in manifest}},
-        "demo_success": manifest.get("demo_success", []),
-        "failures": failures, "stage_wall_s": walls,
-        "wall_s": round(time.perf_counter() - t0, 1),
-        "created": time.strftime("%Y-%m-%dT%H:%M:%S")})
+        demo_success=manifest.get("demo_success", []), failures=failures, stage_wall_s=walls,
+        wall_s=round(time.perf_counter() - t0, 1),
+        created=time.strftime("%Y-%m-%dT%H:%M:%S")))
     return out

@@ -233,7 +233,7 @@ def published_context() -> dict:
 # --- sections ------------------------------------------------------------------------------------
 def _section_common(rs: ResultSet) -> dict:
     cols, rows, pkgs = provenance_rows(rs)
-    failures = rs.meta.get("failures") or {}
+    failures = rs.meta.get("failures", {})  # {} for a folder off the schema
     return {"name": rs.name, "preset": rs.preset, "path": str(rs.path), "error": rs.error,
             "scope": scope(rs) if rs.meta else "", "protocol": protocol_rows(rs),
             "configs": config_rows(rs), "prov_cols": cols, "prov_rows": rows,
@@ -386,8 +386,8 @@ def data_rows(found: list[ResultSet]) -> tuple[list[str], list[list[str]]]:
     """One row per dataset any result set names (meta.json ``datasets``): its policy, size and
     provenance (action statistics, object motion per goal offset, solved starts)."""
     seen: dict[str, dict] = {}
-    for rs in found:
-        for path, facts in (rs.meta.get("datasets") or {}).items():
+    for rs in (r for r in found if not r.error):
+        for path, facts in rs.meta["datasets"].items():
             seen.setdefault(path, facts)
     cols = ["Env", "Policy", "Episodes x steps", "Rendered every", "Action std", "Lag-1 autocorr",
             "Motion per goal offset (mean)", "Starts already solved", "Dataset"]

@@ -1,11 +1,11 @@
 """Reading result folders: the only way ``reports`` learns what ran.
 
-A results folder (written by ``harness run``, ``harness eval`` and ``harness probe``) holds its
-rows (``meta["rows"]``: ``episodes.parquet`` or ``probes.parquet``), ``strips/`` and
-``meta.json``: ``schema_version``, ``experiment``, ``preset``, ``envs``, ``methods``, ``seeds``,
-``tags``, ``overrides``, ``protocol``, ``cells`` (cell id -> env, method, seed, tag, artifact,
-strip path relative to the folder, resolved config), ``failures``, ``wall_s``. Nothing here
-parses folder names or knows how the harness names its artifacts.
+A results folder (written by ``harness run``) holds its rows (``meta["rows"]``:
+``episodes.parquet`` or ``probes.parquet``), ``strips/`` and ``meta.json``, as
+:mod:`reports.schema` defines them: ``read`` parses the meta.json with the schema (its defaults
+filled in) and checks that the rows have their stage's columns; a folder that does not follow
+it is listed with the reason and not used. Nothing here parses folder names or knows how the
+harness names its artifacts.
 """
 
 from __future__ import annotations
@@ -16,8 +16,8 @@ from pathlib import Path
 
 import pandas as pd
 
-SCHEMA_VERSION = 1
-"""The ``meta.json`` schema this reader understands."""
+from reports.schema import SchemaError, missing_columns, parse_meta
+
 PRESET_ORDER = ("paper", "quick", "smoke")
 """The pixel presets, best first."""
 STATE_PRESET = "state"
@@ -74,16 +74,23 @@ def read(folder: Path) -> ResultSet:
     except (OSError, json.JSONDecodeError) as e:
         rs.error = f"meta.json unreadable: {e}"
         return rs
-    if rs.meta.get("schema_version") != SCHEMA_VERSION:
-        rs.error = (f"meta.json schema version {rs.meta.get('schema_version')!r}; this report "
-                    f"reads version {SCHEMA_VERSION}")
+    try:
+        rs.meta = parse_meta(rs.meta).model_dump(mode="json")
+    except SchemaError as e:
+        rs.error = str(e)
         return rs
-    rows = rs.path / str(rs.meta.get("rows", "episodes.parquet"))
+    rows = rs.path / rs.meta["rows"]
     if rows.exists():
         try:
-            rs.df = pd.read_parquet(rows)
+            df = pd.read_parquet(rows)
         except Exception as e:  # a corrupt file is reported, not raised
             rs.error = f"{rows.name} unreadable: {type(e).__name__}: {e}"
+            return rs
+        missing = missing_columns(df.columns, rs.meta["stage"]) if len(df) else []
+        if missing:
+            rs.error = f"{rows.name} lacks the columns {', '.join(missing)} of its stage"
+            return rs
+        rs.df = df
     return rs
 
 

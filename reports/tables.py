@@ -554,7 +554,13 @@ def scaling_spec(df: pd.DataFrame, models: dict | None = None, axis: str = "max_
 # --- Table 2: LIBERO-Goal ------------------------------------------------------------------------
 LIBERO_LABEL = {"rwm_libero": ("RWM", "delta predictor + IDM, proprio fusion, task id"),
                 "bc_libero": ("BC", "action head on the same encoder, task id")}
-N_LIBERO_TASKS = 10
+
+
+def libero_tasks(meta: dict) -> int:
+    """How many task columns Table 2 has: LIBERO-Goal's tasks as the published rows give them,
+    and at least every task the run evaluated (``protocol["eval.tasks"]``)."""
+    evaluated = (meta.get("protocol") or {}).get("eval.tasks") or []
+    return max([len(r.tasks) for r in pub.TABLE2] + [max(evaluated, default=-1) + 1])
 
 
 def _frac(m: float, s: float) -> str:
@@ -569,7 +575,8 @@ def table2_spec(df: pd.DataFrame, meta: dict | None = None, with_published: bool
     demonstrations' success per task, then the paper's rows in their own block. While the data
     are scripted and the evaluation reduced (``meta["comparability"]``), the title says so."""
     meta = meta or {}
-    tasks = [f"T{i}" for i in range(N_LIBERO_TASKS)]
+    n_tasks = libero_tasks(meta)
+    tasks = [f"T{i}" for i in range(n_tasks)]
     cols = ["Method", "Inference"] + tasks + ["Mean", "Seeds"]
     blocks: list[Block] = []
     if len(df):
@@ -583,7 +590,7 @@ def table2_spec(df: pd.DataFrame, meta: dict | None = None, with_published: bool
             d = per[per["method"] == m]
             label, how = LIBERO_LABEL.get(m, (m, ""))
             cells = []
-            for i in range(N_LIBERO_TASKS):
+            for i in range(n_tasks):
                 x = d[d["task"] == i]["success"]
                 mu, sd, _ = mean_std(x) if len(x) else (np.nan, np.nan, 0)
                 cells.append(_frac(mu, sd))
@@ -596,7 +603,7 @@ def table2_spec(df: pd.DataFrame, meta: dict | None = None, with_published: bool
     if demos:
         by = {int(f["task"]): f for f in demos}
         cells = [f"{by[i]['succeeded']}/{by[i]['attempts']}" if i in by else "-"
-                 for i in range(N_LIBERO_TASKS)]
+                 for i in range(n_tasks)]
         total = sum(f["succeeded"] for f in demos)
         blocks.append(Block("Training data: scripted demonstrations kept / attempted per task",
                             [["scripted policy", "waypoints from object poses, with noise"]
@@ -626,7 +633,7 @@ def table2_spec(df: pd.DataFrame, meta: dict | None = None, with_published: bool
         notes.append(f"Our rows: {label}. The published rows were trained on LIBERO's human "
                      "demonstrations (50 per task) and evaluated on 50 episodes x 600 steps.")
     notes.append(f"Published block: {pub.TABLE2_NOTE}")
-    return Table("table2", title, cols, blocks, notes, "ll" + "r" * (N_LIBERO_TASKS + 2))
+    return Table("table2", title, cols, blocks, notes, "ll" + "r" * (n_tasks + 2))
 
 
 def experiment_tables(experiment: str, df: pd.DataFrame, published: bool = True,

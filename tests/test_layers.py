@@ -14,11 +14,14 @@ ALLOWED = {
     "envs": set(),
     "models": {"envs"},
     "probes": {"models", "envs"},
-    "harness": {"probes", "models", "envs"},
+    "harness": {"probes", "models", "envs", "reports"},
     "sweeps": {"harness", "probes", "models", "envs"},
     "reports": set(),
 }
-"""What each package may import of ours (the CLI, ``harness/cli*.py``, may import everything)."""
+"""What each package may import of ours (the CLI, ``harness/cli*.py``, may import everything).
+``harness`` imports of ``reports`` only its schema (:data:`HARNESS_READS`)."""
+HARNESS_READS = {"reports.schema"}
+"""The modules of ``reports`` the harness may import: the results contract it writes."""
 
 
 def _imports(path: Path) -> set[str]:
@@ -28,6 +31,21 @@ def _imports(path: Path) -> set[str]:
             out |= {a.name.split(".")[0] for a in node.names}
         elif isinstance(node, ast.ImportFrom) and node.module and not node.level:
             out.add(node.module.split(".")[0])
+    return out
+
+
+def _modules(path: Path, package: str) -> set[str]:
+    """The modules of ``package`` that ``path`` imports (``from reports.schema import x``:
+    ``reports.schema``)."""
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            out |= {a.name for a in node.names if a.name.split(".")[0] == package}
+        elif isinstance(node, ast.ImportFrom) and node.module and not node.level:
+            if node.module == package:
+                out |= {f"{package}.{a.name}" for a in node.names}
+            elif node.module.split(".")[0] == package:
+                out.add(node.module)
     return out
 
 
@@ -67,6 +85,10 @@ def test_imports_point_down(package):
         if package == "harness" and path.name.startswith("cli"):
             continue
         wrong = (_imports(path) & set(OURS)) - ALLOWED[package] - {package}
+        if package == "harness" and "reports" in _imports(path):
+            extra = _modules(path, "reports") - HARNESS_READS
+            if extra:
+                wrong = wrong | extra
         if wrong:
             bad[rel] = sorted(wrong)
     assert not bad, f"imports against the layers: {bad}"

@@ -177,6 +177,40 @@ def test_results_are_read_from_meta_json_not_folder_names(tmp_path):
     assert "schema version 99" in results.read(found.path).error
 
 
+def test_a_results_folder_off_the_schema_is_one_line(tmp_path):
+    """meta.json of another shape, or rows without their stage's columns: the reader says which
+    field or columns (``reports.schema``), and ``harness report`` stops with that line, exit 2."""
+    import shutil
+
+    import pandas as pd
+    from typer.testing import CliRunner
+
+    from harness.cli import app
+    from reports import results
+    from reports.schema import ResultsMeta
+
+    folder = tmp_path / "results" / "t1"
+    shutil.copytree(RUNS / "results" / "table1-smoke", folder)
+    good = json.loads((folder / "meta.json").read_text())
+    assert results.read(folder).usable and ResultsMeta.model_validate(good)
+    cases = [([1, 2], "holds list, not an object"),
+             ({**good, "cells": []}, "cells: Input should be a valid dictionary"),
+             ({**good, "seeds": ["zero"]}, "seeds.0: Input should be a valid integer"),
+             ({k: v for k, v in good.items() if k != "stage"}, "stage: Field required"),
+             ({**good, "extra_field": 1}, "extra_field: Extra inputs are not permitted")]
+    for meta, why in cases:
+        (folder / "meta.json").write_text(json.dumps(meta))
+        assert why in results.read(folder).error, (why, results.read(folder).error)
+    res = CliRunner().invoke(app, ["report", "--runs", str(tmp_path), "--out",
+                                   str(tmp_path / "rep")])
+    assert res.exit_code == 2 and "extra_field" in res.output and "Traceback" not in res.output
+    (folder / "meta.json").write_text(json.dumps(good))
+    df = pd.read_parquet(folder / "episodes.parquet").drop(columns=["success", "hard"])
+    df.to_parquet(folder / "episodes.parquet")
+    err = results.read(folder).error
+    assert err == "episodes.parquet lacks the columns success, hard of its stage"
+
+
 def test_the_ledger_reads_the_run_that_covers_most(tmp_path):
     """Of several runs of one experiment and track, the ledger and Table 1 read the one with
     most methods, then most training seeds, whatever their folder names sort to."""
