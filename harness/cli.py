@@ -158,6 +158,7 @@ def _run_experiment(name: str, root: Path, workers: int, cluster=None, **kw) -> 
     from harness.experiments import plan, run
     from harness.runs import artifact_lock
     from reports import results, tables
+    from reports.render import to_text
 
     p = plan(name, runs=root, **kw)
     quiet_libraries()
@@ -168,8 +169,8 @@ def _run_experiment(name: str, root: Path, workers: int, cluster=None, **kw) -> 
     rs = results.read(out)
     typer.echo(tables.protocol_line(rs.meta))
     if rs.usable:
-        for t in tables.experiment_tables(rs.experiment, rs.df, published=False, meta=rs.meta):
-            typer.echo(tables.to_text(t))
+        for t in tables.experiment_tables(rs.df, rs.meta, published=False):
+            typer.echo(to_text(t))
     failures = rs.meta["failures"]
     for k, v in failures.items():
         typer.echo(f"failed cell {k}: {v}", err=True)

@@ -56,10 +56,14 @@ def run_table2(preset: str, runs: Path, *, methods: list[str] | None = None,
     out = run(preset, runs, methods=methods, overrides=list(overrides or []), log=typer.echo)
     rs = results.read(out)
     if rs.usable or rs.meta.get("demo_success"):
-        for t in tables.experiment_tables(rs.experiment, rs.df if rs.df is not None else
-                                          __import__("pandas").DataFrame(), meta=rs.meta):
-            typer.echo(tables.to_text(t))
-    for stage, wall in (rs.meta.get("stage_wall_s") or {}).items():
+        import pandas as pd
+
+        from reports.render import to_text
+
+        for t in tables.experiment_tables(rs.df if rs.df is not None else pd.DataFrame(),
+                                          rs.meta):
+            typer.echo(to_text(t))
+    for stage, wall in rs.meta.get("stage_wall_s", {}).items():
         typer.echo(f"wall {stage}: {wall} s")
     failures = rs.meta.get("failures") or {}
     for k, v in failures.items():

@@ -106,6 +106,8 @@ class Experiment:
     tags: dict[str, tuple[str, ...]] = field(default_factory=lambda: {"": ()})
     """Tag -> the config overrides of its cells ("" : none)."""
     seeds: SeedRule = all_train_seeds
+    table: str = "tagged"
+    """The table the report draws from its rows (``reports.schema.TABLE_KINDS``)."""
     state_only: bool = False
     """Only on the state track (``model.encoder=mlp``): its datasets are too large to render."""
 
@@ -116,25 +118,26 @@ class Experiment:
 
 EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
     Experiment("table1", "Table 1: every method on every env, with the random and no-op floors",
-               references=True),
+               references=True, table="table1"),
     Experiment("table3", "Table 3: RWM trained with each loss set (PushT), beside the state "
                "oracle trained with the same loss set", methods=("rwm", "oracle"),
                envs=("pusht",), tags={n: loss_set_overrides(n) for n in LOSS_SETS},
-               seeds=ablation_seeds),
+               seeds=ablation_seeds, table="table3"),
     Experiment("closeloop", "Closed-loop interval: one RWM per env evaluated at each h",
                methods=("rwm",), tags={f"h{h}": (f"plan.h={h}",) for h in H_VALUES},
-               seeds=ablation_seeds),
+               seeds=ablation_seeds, table="closeloop"),
     Experiment("probes", "Frozen-encoder state and action probes of RWM and LeWM",
-               stage="probe", methods=("rwm", "lewm"), seeds=reused_seed),
+               stage="probe", methods=("rwm", "lewm"), seeds=reused_seed, table="probes"),
     Experiment("scaling", "Does compute close the gap? RWM and the state oracle trained at "
                "several budgets on the same data", methods=("rwm", "oracle"),
                envs=("pusht", "reacher"),
-               tags={f"steps{n}": (f"train.max_steps={n}",) for n in SCALING_STEPS}),
+               tags={f"steps{n}": (f"train.max_steps={n}",) for n in SCALING_STEPS},
+               table="scaling"),
     Experiment("scaling_data", "Does data close the gap? RWM and the state oracle trained with "
                "the same step budget on 500, 2,000 and 10,000 episodes (the state track: "
                "render-free data)", methods=("rwm", "oracle"), envs=("pusht", "tworoom"),
                tags={f"episodes{n}": (f"data.episodes={n}",) for n in SCALING_EPISODES},
-               state_only=True),
+               table="scaling", state_only=True),
 )}
 """``harness run NAME`` runs ``EXPERIMENTS[NAME]``."""
 
@@ -324,7 +327,8 @@ def run(p: Plan, runs: Path, workers: int = 2, cluster=None) -> Path:
     full = pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()
     write_parquet(full, p.out / p.spec.rows_file)
     write_json(p.out / "meta.json", results_meta(
-        experiment=p.spec.name, description=p.spec.description, preset=p.preset,
+        experiment=p.spec.name, description=p.spec.description, table=p.spec.table,
+        preset=p.preset,
         stage=p.spec.stage, rows=p.spec.rows_file, envs=p.envs, methods=p.methods,
         seeds=p.seeds, tags={t: list(o) for t, o in p.spec.tags.items()},
         overrides=p.overrides, protocol=_protocol(p), cells=cells, datasets=datasets,

@@ -392,7 +392,7 @@ def run(preset: str = "quick", runs: Path = Path("runs"), *, methods: list[str] 
     keep = ("env", "policy", "episodes", "episode_steps", "env_steps", "resolution",
             "render_every", "collect_wall_s", "content_hash", "provenance", "demo_success")
     write_json(out / "meta.json", results_meta(
-        experiment=EXPERIMENT,
+        experiment=EXPERIMENT, table="table2",
         description="Table 2: LIBERO-Goal per-task SR of RWM (delta predictor, proprio "
                     "fusion, task conditioning) and a behaviour-cloning reference",
         preset=cfg.preset, stage="eval", rows="episodes.parquet", envs=["libero_goal"],

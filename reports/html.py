@@ -23,6 +23,7 @@ from markupsafe import Markup
 
 from reports import bootstrap, claims, failures, figures, tables
 from reports import published as pub
+from reports.render import FORMATS, Table, render, to_html
 from reports.results import TRACK_LABEL, ResultSet, find, track_of, tracks
 
 EXPERIMENTS = ("table1", "table3", "closeloop", "probes", "scaling")
@@ -82,13 +83,13 @@ def _fig(path: Path | None, caption: str, out: Path) -> dict | None:
     return {"src": data_uri(path), "file": str(Path(path).relative_to(out)), "caption": caption}
 
 
-def _write_table(t: tables.Table, stem: str, out: Path) -> dict:
+def _write_table(t: Table, stem: str, out: Path) -> dict:
     files = []
-    for ext in tables.FORMATS:
+    for ext in FORMATS:
         p = out / f"{stem}.{ext}"
-        p.write_text(tables.render(t, ext))
+        p.write_text(render(t, ext))
         files.append(p.name)
-    return {"html": Markup(tables.to_html(t)), "files": files, "title": t.title}
+    return {"html": Markup(to_html(t)), "files": files, "title": t.title}
 
 
 def _uniq(df: pd.DataFrame, col: str) -> str:
@@ -223,7 +224,7 @@ def published_context() -> dict:
     t1.name = "published-table1"
     t3 = [[name, str(val)] for name, val in pub.TABLE3.items()]
     cl = [[str(h), str(val)] for h, val in sorted(pub.CLOSELOOP_MACRO.items())]
-    return {"table1": Markup(tables.to_html(t1)), "table3": t3, "closeloop": cl,
+    return {"table1": Markup(to_html(t1)), "table3": t3, "closeloop": cl,
             "probe_note": f"state-probe R² {pub.STATE_PROBE_R2_ENC['without L_enc']} without "
                           f"and {pub.STATE_PROBE_R2_ENC['with L_enc']} with L_enc",
             "sources": [pub.SOURCE_TABLE1, pub.SOURCE_TABLE3, pub.SOURCE_CLOSELOOP,
@@ -274,7 +275,7 @@ def section_sr(rs: ResultSet, out: Path, floors: ResultSet | None = None) -> dic
     (the state track's, from the pixel track's)."""
     sec = _section_common(rs)
     fl = dict(floors=floors.df, floors_from=floors.name) if floors is not None else {}
-    for t in tables.experiment_tables(rs.experiment, rs.df, meta=rs.meta, **fl):
+    for t in tables.experiment_tables(rs.df, rs.meta, **fl):
         sec["tables"].append(_write_table(t, rs.name, out))
     why = failures.html(rs.df) if len(rs.df) else ""
     if why:  # which part of the success rule the failed episodes miss (rows with err_* columns)
@@ -318,7 +319,7 @@ def section_probes(rs: ResultSet, out: Path) -> dict:
 
 def section_scaling(rs: ResultSet, out: Path) -> dict:
     sec = _section_common(rs)
-    axis = tables.scaling_axis(rs.experiment)
+    axis = tables.scaling_axis(rs.meta)
     models = tables.scaling_models(rs.meta, axis)
     sec["tables"].append(_write_table(tables.scaling_spec(rs.df, models, axis), rs.name, out))
     what = ("training steps (log scale): RWM (solid) and the state oracle (dashed) trained at "

@@ -16,8 +16,14 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-SCHEMA_VERSION = 1
-"""The version of ``meta.json`` written and read; a reader refuses any other."""
+SCHEMA_VERSION = 2
+"""The version of ``meta.json`` written and read; a reader refuses any other (version 2 added
+``table``; a folder of version 1 is rebuilt from its cached cells by rerunning its
+experiment)."""
+
+TABLE_KINDS = ("table1", "table2", "table3", "closeloop", "probes", "scaling", "tagged")
+"""The tables the report draws (``reports.tables.TABLES``): the experiment spec names its kind,
+so the report never dispatches on experiment names."""
 
 EVAL_COLUMNS = ("env", "method", "train_seed", "eval_seed", "episode", "success", "hard",
                 "preset", "cell", "tag", "config_hash", "git_commit", "device")
@@ -65,9 +71,11 @@ class CellMeta(_Strict):
 class ResultsMeta(_Strict):
     """A results folder's ``meta.json``."""
 
-    schema_version: Literal[1] = SCHEMA_VERSION
+    schema_version: Literal[2] = SCHEMA_VERSION
     experiment: str
     description: str = ""
+    table: Literal[TABLE_KINDS]  # type: ignore[valid-type]
+    """The kind of table its rows make (:data:`TABLE_KINDS`; ``tagged``: one column per tag)."""
     preset: str
     stage: Literal["eval", "probe"]
     rows: str

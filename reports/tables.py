@@ -1,7 +1,7 @@
 """Table builders: tidy result rows in, Markdown / LaTeX (booktabs) / HTML strings out.
 
 Each table is first built as a :class:`Table` (a title, column headers, and blocks of rows; a
-block is ``measured``, ``reference`` or ``published``), then rendered by :func:`render`. The
+block is ``measured``, ``reference`` or ``published``), then rendered by :func:`reports.render.render`. The
 builders are pure functions of DataFrames, so golden-text tests pin their output. Published
 numbers always sit in their own block (Table 1) or their own, labelled column (Table 3, closed
 loop): they are never mixed into our measured rows.
@@ -9,14 +9,14 @@ loop): they are never mixed into our measured rows.
 
 from __future__ import annotations
 
-import html as _html
-from dataclasses import dataclass, field
+from collections.abc import Callable
 
 import numpy as np
 import pandas as pd
 
 from reports import published as pub
 from reports.aggregate import ENV_ORDER, METHOD_ORDER, fmt, mean_std, sr_table
+from reports.render import Block, Table, render
 
 ENV_LABEL = {"pusht": "PushT", "cube": "Cube", "reacher": "Reacher", "tworoom": "TwoRoom",
              "macro": "Macro"}
@@ -33,29 +33,10 @@ CEILING = ("oracle", "oracle_gc")
 on the true state) and, in the state track, the GC policy on the true state (the GC-IDM head
 over the state oracle's fixed latent)."""
 REFERENCE = ("random", "noop")
-FORMATS = ("md", "tex", "html")
 LOSS_TERMS = ("loss_int", "loss_enc", "loss_consist")
 """The row columns of Table 3's loss switches (written by the runner from each cell's config)."""
 
 
-@dataclass
-class Block:
-    title: str
-    rows: list[list[str]]
-    kind: str = "measured"  # measured | reference | published
-
-
-@dataclass
-class Table:
-    name: str
-    title: str
-    columns: list[str]
-    blocks: list[Block]
-    notes: list[str] = field(default_factory=list)
-    align: str = ""  # one char per column (l/r/c); default: first l, rest r
-
-    def aligns(self) -> str:
-        return self.align or ("l" + "r" * (len(self.columns) - 1))
 
 
 # --- helpers -------------------------------------------------------------------------------------
@@ -349,123 +330,18 @@ def _r2(x: pd.Series) -> str:
     return f"{m:.3f}" if np.isnan(s) else f"{m:.3f} ± {s:.3f}"
 
 
-# --- renderers -----------------------------------------------------------------------------------
-def _md_cell(s: str) -> str:
-    return str(s).replace("|", "\\|")
-
-
-def to_markdown(t: Table) -> str:
-    n = len(t.columns)
-    sep = {"l": ":---", "r": "---:", "c": ":---:"}
-    lines = [f"**{t.title}**", "", "| " + " | ".join(map(_md_cell, t.columns)) + " |",
-             "|" + "|".join(sep[a] for a in t.aligns()) + "|"]
-    for b in t.blocks:
-        lines.append("| " + " | ".join([f"*{_md_cell(b.title)}*"] + [""] * (n - 1)) + " |")
-        for r in b.rows:
-            lines.append("| " + " | ".join(map(_md_cell, r)) + " |")
-    if t.notes:
-        lines.append("")
-        lines += [f"- {_md_cell(x)}" for x in t.notes]
-    return "\n".join(lines) + "\n"
-
-
-_TEX = {"\\": r"\textbackslash{}", "&": r"\&", "%": r"\%", "$": r"\$", "#": r"\#", "_": r"\_",
-        "{": r"\{", "}": r"\}", "~": r"\textasciitilde{}", "^": r"\^{}"}
-_TEX_UNICODE = {"±": r"$\pm$", "×": r"$\times$", "†": r"$^\dagger$", "✓": r"\checkmark",
-                "→": r"$\rightarrow$"}
-
-
-_TEX_AFTER = {r"R\^{}2": r"$R^2$", r"z\textasciitilde{}": r"$\tilde{z}$"}
-
-
-def tex_escape(s: str) -> str:
-    out = "".join(_TEX.get(c, c) for c in str(s))
-    for k, val in {**_TEX_UNICODE, **_TEX_AFTER}.items():
-        out = out.replace(k, val)
-    return out
-
-
-def to_latex(t: Table) -> str:
-    n = len(t.columns)
-    lines = ["% needs \\usepackage{booktabs} (and amssymb for \\checkmark)",
-             "\\begin{table}[t]", "\\centering", "\\small",
-             f"\\caption{{{tex_escape(t.title)}}}", f"\\label{{tab:{t.name}}}",
-             f"\\begin{{tabular}}{{{t.aligns()}}}", "\\toprule",
-             " & ".join(tex_escape(c) for c in t.columns) + " \\\\"]
-    for b in t.blocks:
-        lines.append("\\midrule")
-        lines.append(f"\\multicolumn{{{n}}}{{l}}{{\\textit{{{tex_escape(b.title)}}}}} \\\\")
-        for r in b.rows:
-            lines.append(" & ".join(tex_escape(c) for c in r) + " \\\\")
-    lines += ["\\bottomrule", "\\end{tabular}"]
-    if t.notes:
-        lines.append("\\par\\smallskip\\footnotesize " + " ".join(tex_escape(x) for x in t.notes))
-    lines.append("\\end{table}")
-    return "\n".join(lines) + "\n"
-
-
-def to_html(t: Table) -> str:
-    e = _html.escape
-    n = len(t.columns)
-    cls = {"l": "l", "r": "r", "c": "c"}
-    al = t.aligns()
-    out = [f'<table class="results" id="table-{e(t.name)}">',
-           f"<caption>{e(t.title)}</caption>",
-           "<thead><tr>" + "".join(f'<th class="{cls[a]}">{e(c)}</th>'
-                                   for c, a in zip(t.columns, al)) + "</tr></thead>"]
-    for b in t.blocks:
-        out.append(f'<tbody class="{e(b.kind)}">')
-        out.append(f'<tr class="block"><th colspan="{n}">{e(b.title)}</th></tr>')
-        for r in b.rows:
-            out.append("<tr>" + "".join(f'<td class="{cls[a]}">{e(str(c))}</td>'
-                                        for c, a in zip(r, al)) + "</tr>")
-        out.append("</tbody>")
-    out.append("</table>")
-    if t.notes:
-        out.append('<ul class="notes">' + "".join(f"<li>{e(x)}</li>" for x in t.notes)
-                   + "</ul>")
-    return "\n".join(out) + "\n"
-
-
-def to_text(t: Table) -> str:
-    """A plain-text table for the terminal: aligned columns, block titles as rules."""
-    rows = [r for b in t.blocks for r in b.rows]
-    widths = [max([len(str(c)) for c in col] + [1]) for col in zip(t.columns, *rows)]
-    al = t.aligns()
-
-    def line(cells) -> str:
-        return "  ".join(str(c).rjust(w) if a == "r" else str(c).center(w) if a == "c"
-                         else str(c).ljust(w) for c, w, a in zip(cells, widths, al)).rstrip()
-
-    total = sum(widths) + 2 * (len(widths) - 1)
-    out = [t.title, line(t.columns), "=" * total]
-    for b in t.blocks:
-        out.append(f"-- {b.title} " + "-" * max(0, total - len(b.title) - 4))
-        out += [line(r) for r in b.rows]
-    return "\n".join(out) + "\n"
-
-
-def render(t: Table, fmt_: str = "md") -> str:
-    if fmt_ == "text":
-        return to_text(t)
-    if fmt_ == "md":
-        return to_markdown(t)
-    if fmt_ == "tex":
-        return to_latex(t)
-    if fmt_ == "html":
-        return to_html(t)
-    raise ValueError(f"unknown table format {fmt_!r}; choose from text, {', '.join(FORMATS)}")
-
-
 # --- other experiments ---------------------------------------------------------------------------
 SCALING_AXES = {"max_steps": ("train", "training steps", "Training steps"),
                 "episodes": ("data", "episodes", "Episodes")}
 """A scaling experiment's axis (its rows' column) -> (config section, axis label, column)."""
 
 
-def scaling_axis(experiment: str) -> str:
-    """``episodes`` for the data axis (``scaling_data``), else ``max_steps``."""
-    return "episodes" if experiment == "scaling_data" else "max_steps"
+def scaling_axis(meta: dict) -> str:
+    """The axis a scaling results folder varies, from its tags' overrides (``meta["tags"]``):
+    ``episodes`` (``data.episodes=N``) or ``max_steps`` (``train.max_steps=N``, the default)."""
+    keys = {o.split("=", 1)[0].split(".", 1)[-1] for over in (meta.get("tags") or {}).values()
+            for o in over}
+    return next((a for a in SCALING_AXES if a in keys), "max_steps")
 
 
 def scaling_models(meta: dict, axis: str = "max_steps") -> dict:
@@ -636,27 +512,28 @@ def table2_spec(df: pd.DataFrame, meta: dict | None = None, with_published: bool
     return Table("table2", title, cols, blocks, notes, "ll" + "r" * (n_tasks + 2))
 
 
-def experiment_tables(experiment: str, df: pd.DataFrame, published: bool = True,
-                      meta: dict | None = None, floors: pd.DataFrame | None = None,
-                      floors_from: str = "") -> list[Table]:
-    """The tables of one experiment's rows (the report's and the terminal's); ``meta`` is the
-    results folder's meta.json (the scaling table reads its models' metrics there); ``floors``
-    and ``floors_from``: Table 1's borrowed floors (:func:`table1_spec`)."""
-    if experiment in ("scaling", "scaling_data"):
-        axis = scaling_axis(experiment)
-        return [scaling_spec(df, scaling_models(meta or {}, axis), axis)]
-    if experiment == "table1":
-        return [table1_spec(df, with_published=published, floors=floors,
-                            floors_from=floors_from)]
-    if experiment == "table2":
-        return [table2_spec(df, meta, with_published=published)]
-    if experiment == "table3":
-        return [table3_spec(df)]
-    if experiment == "closeloop":
-        return [closeloop_spec(df)]
-    if experiment == "probes":
-        return [probe_spec(df)]
-    return [tagged_spec(df, experiment)]
+TABLES: dict[str, Callable[..., list[Table]]] = {
+    "table1": lambda df, meta, published, floors, floors_from: [
+        table1_spec(df, with_published=published, floors=floors, floors_from=floors_from)],
+    "table2": lambda df, meta, published, *_: [table2_spec(df, meta, with_published=published)],
+    "table3": lambda df, *_: [table3_spec(df)],
+    "closeloop": lambda df, *_: [closeloop_spec(df)],
+    "probes": lambda df, *_: [probe_spec(df)],
+    "scaling": lambda df, meta, *_: [scaling_spec(df, scaling_models(meta, scaling_axis(meta)),
+                                                  scaling_axis(meta))],
+    "tagged": lambda df, meta, *_: [tagged_spec(df, meta.get("experiment", "results"))],
+}
+"""Each kind of table (``reports.schema.TABLE_KINDS``; a results folder's ``meta["table"]``)
+-> its builder (rows, meta, with published rows, Table 1's borrowed floors and their source)."""
+
+
+def experiment_tables(df: pd.DataFrame, meta: dict, published: bool = True,
+                      floors: pd.DataFrame | None = None, floors_from: str = "") -> list[Table]:
+    """The tables of one results folder's rows (the report's and the terminal's), by the kind
+    its ``meta["table"]`` names; ``meta`` is its meta.json (the scaling table reads its models'
+    metrics there, Table 2 its protocol); ``floors`` and ``floors_from``: Table 1's borrowed
+    floors (:func:`table1_spec`)."""
+    return TABLES[meta.get("table", "tagged")](df, meta, published, floors, floors_from)
 
 
 def protocol_line(meta: dict) -> str:

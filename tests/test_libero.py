@@ -172,17 +172,18 @@ def test_table2_keeps_published_rows_apart_and_says_it_is_not_comparable():
     import pandas as pd
 
     from reports import tables
+    from reports.render import render
 
     rows = [{"env": "libero_goal", "method": m, "train_seed": 0, "task": t, "eval_seed": 0,
              "episode": e, "success": (m == "rwm_libero" and e < 3) or (t == 1 and e == 0)}
             for m in ("rwm_libero", "bc_libero") for t in (1, 8) for e in range(4)]
     df = pd.DataFrame(rows)
-    meta = {"comparability": "scripted demonstrations, reduced evaluation: not comparable to "
+    meta = {"table": "table2", "comparability": "scripted demonstrations, reduced evaluation: not comparable to "
                              "the published numbers",
             "demo_success": [{"task": 1, "succeeded": 5, "attempts": 6},
                              {"task": 0, "succeeded": 0, "attempts": 3}],
             "protocol": {"eval.episodes": 4, "eval.max_steps": 300}}
-    (t,) = tables.experiment_tables("table2", df, meta=meta)
+    (t,) = tables.experiment_tables(df, meta)
     assert "not comparable to the published numbers" in t.title
     kinds = [b.kind for b in t.blocks]
     assert kinds == ["measured", "reference", "published"]
@@ -194,7 +195,7 @@ def test_table2_keeps_published_rows_apart_and_says_it_is_not_comparable():
     pub = {r[0]: r for r in t.blocks[2].rows}
     assert pub["RWM"][-2] == "0.930" and pub["OpenVLA-OFT (external)"][-2] == "0.970"
     for fmt in ("md", "tex", "html", "text"):
-        assert "0.930" in tables.render(t, fmt)
+        assert "0.930" in render(t, fmt)
 
 
 def test_cli_run_table2_without_libero_is_one_line(monkeypatch, tmp_path):

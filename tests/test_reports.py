@@ -106,10 +106,11 @@ def test_published_numbers():
 
 def test_tables_from_empty_frames_do_not_crash():
     from reports import tables
+    from reports.render import FORMATS
 
     empty = pd.DataFrame()
     for fn in (tables.table1, tables.table3, tables.closeloop_table):
-        for f in tables.FORMATS:
+        for f in FORMATS:
             assert fn(empty, fmt=f)
     assert "98.33" in tables.closeloop_table(empty)
 

@@ -205,6 +205,7 @@ def test_scaling_data_plans_three_datasets_at_one_step_budget(tmp_path):
 def test_scaling_table_and_figure_over_episodes(tmp_path):
     """The scaling table and figure read the data axis (``episodes``) like the steps axis."""
     from reports import figures, tables
+    from reports.render import render
 
     rows = []
     for n, sr in ((500, 0.2), (2000, 0.5), (10000, 0.9)):
@@ -215,7 +216,11 @@ def test_scaling_table_and_figure_over_episodes(tmp_path):
                              "episodes": n, "tag": f"episodes{n}", "goal_offset": 25,
                              "budget": 50, "preset": "state"})
     df = pd.DataFrame(rows)
-    t = tables.experiment_tables("scaling_data", df, meta={})[0]
-    text = tables.render(t, "md")
+    meta = {"table": "scaling", "tags": {f"episodes{n}": [f"data.episodes={n}"]
+                                         for n in (500, 2000, 10000)}}
+    assert tables.scaling_axis(meta) == "episodes"
+    assert tables.scaling_axis({"tags": {"steps400": ["train.max_steps=400"]}}) == "max_steps"
+    t = tables.experiment_tables(df, meta)[0]
+    text = render(t, "md")
     assert "Episodes" in text and "10000" in text and "90.0" in text and "20.0" in text
     assert figures.scaling_figure(df, tmp_path, axis="episodes").exists()
