@@ -28,7 +28,8 @@ import numpy as np
 from pydantic import Field
 
 from envs.config import ConfigError, Section, parse
-from envs.libero import N_TASKS, TASKS, LiberoDataConfig
+from envs.libero import N_TASKS, TASKS
+from envs.libero_demos import LiberoDataConfig
 from models.config import TrainConfig
 from models.libero import METHODS, LiberoModelConfig
 
@@ -142,7 +143,7 @@ def _hash(obj) -> str:
 
 
 def data_key(cfg: Table2Config) -> dict:
-    from envs.libero import SCRIPT_VERSION
+    from envs.libero_scripted import SCRIPT_VERSION
 
     d = cfg.data.model_dump(mode="json")
     d.pop("workers")
@@ -182,7 +183,7 @@ def eval_dir(cfg: Table2Config, method: str, seed: int, runs: Path) -> Path:
 
 # --- the stages ---------------------------------------------------------------------------------
 def collect(cfg: Table2Config, runs: Path) -> Path:
-    from envs.libero import collect_demos
+    from envs.libero_demos import collect_demos
     from harness.progress import Bar
     from harness.runs import artifact_lock
 
@@ -319,7 +320,8 @@ def run(preset: str = "quick", runs: Path = Path("runs"), *, methods: list[str] 
     import pandas as pd
 
     from envs.files import read_json, write_json, write_parquet
-    from envs.libero import stop_workers, unavailable_reason
+    from envs.libero_demos import stop_workers
+    from envs.libero_venv import unavailable_reason
     from harness.config import to_dict
     from reports.schema import results_meta
 

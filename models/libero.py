@@ -290,7 +290,7 @@ class LiberoDataModule(L.LightningDataModule):
     def __init__(self, ds, cfg: LiberoModelConfig, batch_size: int, val_frac: float, seed: int):
         super().__init__()
         from envs.dataset import SegmentView
-        from envs.libero import episode_tasks
+        from envs.libero_demos import episode_tasks
 
         self.ds, self.bs, self.seed = ds, batch_size, seed
         self.view = SegmentView(ds, cfg.frame_skip, cfg.segment, cfg.history)

@@ -72,9 +72,9 @@ def test_one_place_sets_the_mujoco_gl_default():
             if isinstance(node, ast.Constant) and node.value == "MUJOCO_GL":
                 setters.append(str(p.relative_to(ROOT)))
     setters = [s for s in setters if s != "tests/test_layers.py"]  # this test names it
-    assert sorted(set(setters)) == ["envs/__init__.py", "envs/libero.py"], setters
-    # envs/libero.py only passes the value on to LIBERO's own interpreter
-    assert 'os.environ["MUJOCO_GL"]' in (ROOT / "envs" / "libero.py").read_text()
+    assert sorted(set(setters)) == ["envs/__init__.py", "envs/libero_venv.py"], setters
+    # envs/libero_venv.py only passes the value on to LIBERO's own interpreter
+    assert 'os.environ["MUJOCO_GL"]' in (ROOT / "envs" / "libero_venv.py").read_text()
 
 
 @pytest.mark.parametrize("package", OURS)

@@ -9,7 +9,7 @@ import json
 import numpy as np
 import pytest
 
-from envs.libero import available, unavailable_reason
+from envs.libero_venv import available, unavailable_reason
 
 needs_libero = pytest.mark.skipif(not available(), reason=f"LIBERO unavailable: "
                                   f"{unavailable_reason()}")
@@ -101,7 +101,7 @@ def _tiny_dataset(root, episodes=4, steps=30):
 
 @pytest.mark.parametrize("method", ["rwm_libero", "bc_libero"])
 def test_train_and_load_on_a_tiny_dataset(tmp_path, method, capsys):
-    from envs.libero import episode_tasks
+    from envs.libero_demos import episode_tasks
     from models.config import TrainConfig
     from models.libero import load, train
 
@@ -201,7 +201,7 @@ def test_table2_keeps_published_rows_apart_and_says_it_is_not_comparable():
 def test_cli_run_table2_without_libero_is_one_line(monkeypatch, tmp_path):
     from typer.testing import CliRunner
 
-    from envs import libero
+    from envs import libero_venv as libero
     from harness.cli import app
 
     monkeypatch.setenv("RWM_LIBERO_PYTHON", str(tmp_path / "missing-python"))

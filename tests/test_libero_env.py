@@ -10,16 +10,9 @@ import numpy as np
 import pytest
 
 from envs import libero_worker as proto
-from envs.libero import (
-    GRIP_CLOSE,
-    N_TASKS,
-    LiberoGoal,
-    LiberoScripted,
-    LiberoUnavailable,
-    available,
-    task_waypoints,
-    unavailable_reason,
-)
+from envs.libero import GRIP_CLOSE, N_TASKS, LiberoGoal
+from envs.libero_scripted import LiberoScripted, task_waypoints
+from envs.libero_venv import LiberoUnavailable, available, unavailable_reason
 
 needs_libero = pytest.mark.skipif(not available(), reason=f"LIBERO unavailable: "
                                   f"{unavailable_reason()}")
@@ -45,7 +38,7 @@ def test_protocol_round_trip_keeps_arrays_and_types():
 
 
 def test_missing_libero_is_a_clear_error(monkeypatch, tmp_path):
-    from envs import libero
+    from envs import libero_venv as libero
 
     monkeypatch.setenv("RWM_LIBERO_PYTHON", str(tmp_path / "nope" / "python"))
     libero._check.cache_clear()
@@ -127,7 +120,7 @@ def test_scripted_policy_walks_its_waypoints(task):
 # --- with the simulator ------------------------------------------------------------------------
 @needs_libero
 def test_worker_reports_libero_versions():
-    from envs.libero import Worker
+    from envs.libero_venv import Worker
 
     w = Worker()
     try:
