@@ -14,6 +14,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import gymnasium as gym  # noqa: E402
 
+from envs.config import ConfigError
+
 ENVS: dict[str, str] = {
     "pusht": "rwm/PushT-v0",
     "tworoom": "rwm/TwoRoom-v0",
@@ -96,8 +98,6 @@ def make_env(name: str, resolution: int = 64, **kwargs):
 
 def check_policy(env: str, policy: str) -> None:
     """Raise ConfigError unless ``policy`` is one of ``env``'s collection policies."""
-    from envs.config import ConfigError
-
     valid = POLICIES[env_name(env)]
     if policy not in valid:
         raise ConfigError(f"unknown data.policy {policy!r} for {env}; choose from "

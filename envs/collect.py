@@ -19,10 +19,21 @@ from pathlib import Path
 
 import numpy as np
 
+from envs import ENVS, check_policy, env_kwargs, env_spec, make_env, make_policy, policy_kwargs
+from envs import env_name as normalise
 from envs.config import DataConfig
-from envs.dataset import MANIFEST, SCHEMA_VERSION, episode_table, write_shard
+from envs.dataset import (
+    MANIFEST,
+    SCHEMA_VERSION,
+    SHARD_KEYS,
+    TrajectoryDataset,
+    episode_table,
+    sha256_file,
+    write_shard,
+)
 from envs.files import atomic_write_text, read_json, remove_temporaries
 from envs.procs import stop_pool, task, worker_init
+from envs.provenance import dataset_provenance
 
 
 def _episode_rng(seed: int, episode: int) -> tuple[int, np.random.Generator]:
@@ -68,7 +79,6 @@ def _collect_shard(args: tuple) -> dict:
     """Worker: collect the episodes of one shard and write it. Runs in a fresh process."""
     (env_name, resolution, seed, steps, episodes, path, policy_name, pkw, render_every, ekw,
      render) = args
-    from envs import make_env, make_policy
 
     with task():
         env = make_env(env_name, resolution=resolution, **ekw)
@@ -84,8 +94,6 @@ def _collect_shard(args: tuple) -> dict:
 
 def _written(path: Path) -> dict | None:
     """The manifest entry of a shard an earlier, interrupted run wrote completely, else None."""
-    from envs.dataset import SHARD_KEYS, sha256_file
-
     entry = read_json(path.with_suffix(".json"))
     if not (isinstance(entry, dict) and all(k in entry for k in SHARD_KEYS)
             and path.exists() and path.stat().st_size == entry["bytes"]):
@@ -97,9 +105,6 @@ def collect(env_name: str, data: DataConfig, out: str | Path, *,
             progress: Callable[[int, int], None] | None = None) -> Path:
     """Collect the dataset of ``data`` into ``out`` (a folder that must not exist yet, or be
     complete); ``progress(shards_done, shards)`` is called as shards finish."""
-    from envs import ENVS, check_policy, env_kwargs, env_spec, make_policy, policy_kwargs
-    from envs import env_name as normalise
-
     env_name = normalise(env_name)
     check_policy(env_name, data.policy)
     out = Path(out)
@@ -180,8 +185,6 @@ def collect(env_name: str, data: DataConfig, out: str | Path, *,
     }
     atomic_write_text(partial / MANIFEST, json.dumps(manifest, indent=2))
     # what the data are made of (policy, action statistics, object motion, solved starts)
-    from envs.dataset import TrajectoryDataset
-    from envs.provenance import dataset_provenance
 
     ds = TrajectoryDataset(partial, verify=False)
     manifest["provenance"] = {"policy": manifest["policy"], **dataset_provenance(

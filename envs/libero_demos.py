@@ -14,6 +14,7 @@ import numpy as np
 from pydantic import Field
 
 from envs.config import Section
+from envs.files import atomic_write_text, read_json
 from envs.libero import N_TASKS, TASKS, LiberoGoal
 from envs.libero_scripted import LiberoScripted
 
@@ -83,7 +84,6 @@ def _collect_task(args) -> dict:
         rows = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
         entry = write_shard(episode_table(rows), Path(path))
     done = {"facts": facts, "entry": entry}
-    from envs.files import atomic_write_text
 
     atomic_write_text(Path(path).with_suffix(".json"), json.dumps(done))  # resumable per task
     return done
@@ -92,7 +92,6 @@ def _collect_task(args) -> dict:
 def _task_done(path: Path) -> dict | None:
     """The result of a task an earlier, interrupted collection finished (its shard intact)."""
     from envs.dataset import sha256_file
-    from envs.files import read_json
 
     done = read_json(path.with_suffix(".json"))
     if not isinstance(done, dict) or "facts" not in done:
@@ -144,7 +143,6 @@ def collect_demos(cfg: LiberoDataConfig, out: str | Path, *, progress=None) -> P
     from multiprocessing import get_context
 
     from envs.dataset import MANIFEST, SCHEMA_VERSION, TrajectoryDataset
-    from envs.files import atomic_write_text
 
     out = Path(out)
     if (out / MANIFEST).exists():

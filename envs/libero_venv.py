@@ -13,6 +13,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from envs import libero_worker as proto
+
 ROOT = Path(__file__).resolve().parent.parent
 VENV = ROOT / ".venv-libero"
 WORKER = Path(__file__).resolve().parent / "libero_worker.py"
@@ -80,8 +82,6 @@ class Worker:
     """A LIBERO worker process (``envs/libero_worker.py`` under the LIBERO interpreter)."""
 
     def __init__(self, python: Path | None = None):
-        from envs import libero_worker as proto
-
         self._proto = proto
         why = unavailable_reason() if python is None else _check(str(python))
         if why:

@@ -25,6 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
+from envs import make_env
+from envs.files import read_json, write_json
+
 Array = np.ndarray
 
 MOTION: dict[str, tuple[tuple[str, tuple[int, ...], str, str], ...]] = {
@@ -84,8 +87,6 @@ def dataset_provenance(env_name: str, states: Array, probe: Array, actions: Arra
                        episode: Array, *, goal_offset: int = 25, max_pairs: int = 2000,
                        seed: int = 0) -> dict:
     """The provenance block of one dataset (see the module docstring)."""
-    from envs import make_env
-
     episode = np.asarray(episode)
     n = len(episode)
     change = np.flatnonzero(np.diff(episode)) + 1
@@ -114,7 +115,6 @@ def provenance_for(folder: str | Path, goal_offset: int) -> dict:
     when it was computed for that offset, else computed from the data once and kept in
     ``provenance-o<offset>.json`` beside the manifest (empty if the folder has no manifest)."""
     from envs.dataset import MANIFEST, TrajectoryDataset
-    from envs.files import read_json, write_json
 
     folder = Path(folder)
     m = read_json(folder / MANIFEST, {}) or {}

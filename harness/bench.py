@@ -11,14 +11,19 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
+from envs import ENVS, make_env, make_policy
+from harness.config import from_dict, to_dict
+from harness.logs import quiet_libraries
+from harness.runs import runs_root
+from harness.stages import collect, open_dataset
+from models.methods import encoder_inputs, reads_frames
+
 console = Console()
 
 
 def _rollout_rate(args: tuple) -> float:
     """Env steps/s of the data policy, with or without rendering, in this process (episodes of
     200 steps, as the presets collect)."""
-
-    from envs import make_env, make_policy
 
     name, steps, resolution, render = args
     env = make_env(name, resolution=resolution)
@@ -44,8 +49,6 @@ def bench_collect(envs=None, steps: int = 400, resolution: int = 64, workers: in
     """Collection throughput per env: the data policy's env steps/s in one process and in
     ``workers`` processes at once, rendered at ``resolution`` and render-free (physics and
     policy only, ``data.render=false``), as ``render`` says (both, on, off)."""
-    from envs import ENVS
-
     names = envs or list(ENVS)
     modes = {"both": (False, True), "on": (True,), "off": (False,)}[render]
     rows = []
@@ -143,10 +146,6 @@ def _train_rate(args: tuple) -> dict:
 
     import torch
 
-    from harness.config import from_dict, to_dict
-    from harness.logs import quiet_libraries
-    from harness.stages import open_dataset
-
     mode, cfg_dict, runs, steps, threads = args
     torch.set_num_threads(threads)
     quiet_libraries()
@@ -157,7 +156,6 @@ def _train_rate(args: tuple) -> dict:
 
     m, t = cfg.model, cfg.train
     torch.manual_seed(0)
-    from models.methods import encoder_inputs, reads_frames
 
     dm = SegmentDataModule(ds, frame_skip=m.frame_skip, segment=cfg.rwm.segment,
                            history=m.history, batch_size=t.batch_size, val_frac=t.val_frac,
@@ -217,10 +215,6 @@ def bench_train(cfg, steps: int = 20, threads: int = 1, runs: Path | None = None
     """Training samples/s of RWM on the dataset of ``cfg`` (collected first if missing) through
     Lightning and through a plain torch loop of the same model, measured in the same run, and
     peak memory."""
-    from harness.config import to_dict
-    from harness.runs import runs_root
-    from harness.stages import collect
-
     root = runs_root(runs)
     collect(cfg, root)
     env, preset = cfg.env, cfg.preset
@@ -231,7 +225,6 @@ def bench_train(cfg, steps: int = 20, threads: int = 1, runs: Path | None = None
             rows.append(pool.submit(_train_rate, (mode, to_dict(cfg), str(root), steps,
                                                   threads)).result())
     base = rows[0]["samples_s"]
-    from models.methods import reads_frames
 
     obs = (f"{cfg.data.resolution} px" if reads_frames("rwm", cfg.model)
            else f"{cfg.model.encoder} encoder on the probe state")

@@ -24,6 +24,11 @@ from rich.table import Table
 
 from envs.files import write_json
 from harness.config import Config, apply_overrides
+from harness.evaluate import run_episodes, sample_starts
+from harness.logs import quiet_libraries
+from harness.stages import collect, open_dataset
+from models.devices import device_label
+from models.methods import METHODS, load, module_class
 
 console = Console()
 if not console.is_terminal:
@@ -45,12 +50,7 @@ def bench_gpu(cfg: Config, *, runs: Path, device: str = "cuda", method: str = "r
     import lightning as L
     from lightning.pytorch.callbacks import Callback
 
-    from harness.evaluate import run_episodes, sample_starts
-    from harness.logs import quiet_libraries
-    from harness.stages import collect, open_dataset
     from models.data import SegmentDataModule
-    from models.devices import device_label
-    from models.methods import METHODS, load, module_class
 
     quiet_libraries()
     dev = torch.device(device)

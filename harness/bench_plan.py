@@ -29,8 +29,9 @@ import torch
 from rich.console import Console
 from rich.table import Table
 
+from envs import make_env
 from harness.config import Config, to_dict
-from models.planners import PlanContext, new_episode_ids
+from models.planners import PlanContext, new_episode_ids, rwm_planner
 
 console = Console()
 if not console.is_terminal:  # piped or captured: rich would wrap the table at 80 columns
@@ -75,7 +76,6 @@ def _planners(cfg: Config, action_dim: int, device: str) -> list[tuple[str, obje
     from models.gcidm import GCIDMModule, gcidm_planner
     from models.lewm import LeWMModule, cem_planner
     from models.lit import RWMModule
-    from models.planners import rwm_planner
 
     kw = dict(model=to_dict(cfg.model), train=to_dict(cfg.train),
               resolution=cfg.data.resolution, action_dim=action_dim, total_steps=1)
@@ -127,8 +127,6 @@ def bench_plan(cfg: Config, episodes_batch: int = 10, repeats: int = 5,
     ``cfg``'s size; return the rows. ``threads`` > 0 sets torch's thread count; with ``runs``
     the rows are also written to ``runs/bench/plan-<env>-<preset>.json``.
     """
-    from envs import make_env
-
     if threads > 0:
         torch.set_num_threads(threads)
     e = make_env(cfg.env, resolution=cfg.data.resolution)

@@ -23,9 +23,12 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from envs.procs import interrupt_on_sigterm
 from harness.config import from_dict, to_dict
+from harness.logs import quiet_libraries
 from harness.progress import console
-from harness.scheduler import Executor, Fatal, Job, Outcome, fatal, visible_gpus
+from harness.scheduler import Executor, Fatal, Job, Outcome, _error, fatal, visible_gpus
+from harness.stages import run_stage
 
 LAUNCHERS = ("local", "slurm", "submitit-local")
 """``harness run --launcher``: the local process pool (default), Slurm through submitit, or
@@ -105,11 +108,6 @@ def stage_job(kind: str, cfg_dict: dict, method: str, seed: int, runs: str,
     not survive submitit's pickled traceback): ``{"ok", "wall_s"}`` or ``{"ok": False,
     "fatal", "error"}``."""
     import torch
-
-    from envs.procs import interrupt_on_sigterm
-    from harness.logs import quiet_libraries
-    from harness.scheduler import _error
-    from harness.stages import run_stage
 
     interrupt_on_sigterm()  # scancel's SIGTERM stops the stage (submitit bypasses it)
     torch.set_num_threads(max(1, threads))

@@ -20,6 +20,7 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, Field, field_validator, model_validator
 from pydantic.fields import FieldInfo
 
+from envs import DEFAULT_POLICY, MUJOCO_ENVS, check_policy, env_name
 from envs.config import ConfigError, DataConfig, Section, parse
 from models.config import (
     GCIDMConfig,
@@ -28,7 +29,9 @@ from models.config import (
     PlanConfig,
     RWMConfig,
     TrainConfig,
+    check_logger,
 )
+from models.methods import METHODS
 from probes.config import ProbeConfig
 
 __all__ = ["ConfigError", "Config", "EvalConfig", "PRESETS", "DEFAULT_PRESET", "SECTIONS",
@@ -87,14 +90,10 @@ class Config(Section):
     @field_validator("env")
     @classmethod
     def _known_env(cls, v: str) -> str:
-        from envs import env_name
-
         return env_name(v)  # a ValueError names the known envs
 
     @model_validator(mode="after")
     def _cross_section(self):
-        from envs import check_policy
-
         check_policy(self.env, self.data.policy)
         if self.eval.start_split == "heldout" and self.train.heldout_frac <= 0:
             raise ValueError("eval.start_split=heldout needs train.heldout_frac > 0 (episodes "
@@ -103,7 +102,6 @@ class Config(Section):
             raise ValueError(f"data.render_every={self.data.render_every} must divide "
                              f"model.frame_skip={self.model.frame_skip} (training reads every "
                              "frame_skip-th frame)")
-        from envs import MUJOCO_ENVS
 
         if self.data.supersample > 1 and self.env not in MUJOCO_ENVS:
             raise ValueError(f"data.supersample applies to the MuJoCo envs "
@@ -222,8 +220,6 @@ def _state_sections(preset: str, env: str) -> dict[str, dict[str, Any]]:
 
 def make_config(preset: str = DEFAULT_PRESET, env: str = "pusht") -> Config:
     """The resolved config of ``preset`` for ``env`` (a short name or gymnasium id)."""
-    from envs import DEFAULT_POLICY, env_name
-
     try:
         env = env_name(env)
     except ValueError as e:
@@ -288,9 +284,6 @@ def check_cell(cfg: Config, method: str, final: str) -> None:
     """The ranges that depend on what a cell runs (its method and last stage), checked before any
     work starts; a ConfigError names the fields. A field no stage of the cell reads is never
     checked (a GC-IDM horizon does not stop an RWM run)."""
-    from models.config import check_logger
-    from models.methods import METHODS
-
     d = cfg.data
     fs = cfg.model.frame_skip
     if method in METHODS and final in ("train", "eval", "probe"):

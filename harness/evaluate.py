@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from envs import make_env
 from harness.config import EvalConfig
 from models.planners import PlanContext, new_episode_ids
 
@@ -56,8 +57,6 @@ def run_episodes(env_name: str, planner, starts: np.ndarray, goals: np.ndarray, 
                  ) -> list[EpisodeResult]:
     """Run one episode per (start state, goal state) pair, ``num_envs`` at a time; the envs are
     built with ``env_kwargs`` (the dataset's rendering options)."""
-    from envs import make_env
-
     fs, k = planner.frame_skip, planner.history
     # a planner that reads probe states (or nothing) gets no frames: none is drawn, except for
     # the episodes kept for the strip
@@ -198,8 +197,6 @@ def failure_frames(env_name: str, results: list[EpisodeResult], picks: list[int]
                    env_kwargs: dict | None = None) -> list[list[np.ndarray]]:
     """For each picked episode, its start, its end and its goal, drawn from the recorded
     states (so a planner that read no frames gets its failures drawn too)."""
-    from envs import make_env
-
     env = make_env(env_name, resolution=resolution, **(env_kwargs or {}))
     env.draw = True
     rows = []

@@ -32,7 +32,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from envs import ENVS, env_name
-from envs.files import write_json, write_parquet
+from envs.dataset import MANIFEST
+from envs.files import read_json, write_json, write_parquet
+from envs.provenance import provenance_for
 from harness.config import Config, ConfigError, apply_overrides, make_config, to_dict
 from harness.runs import dataset_dir, model_dir, suffixed
 from harness.scheduler import Job, cell_jobs, merge, run_jobs
@@ -257,10 +259,6 @@ def _protocol(p: Plan) -> dict:
 def _dataset_facts(folder: Path, goal_offset: int) -> dict:
     """What the report shows about a dataset: its size, policy and provenance block, the
     latter for the evaluation's ``goal_offset`` (object motion and already-solved starts)."""
-    from envs.dataset import MANIFEST
-    from envs.files import read_json
-    from envs.provenance import provenance_for
-
     m = read_json(folder / MANIFEST, {}) or {}
     keep = ("env", "policy", "episodes", "episode_steps", "env_steps", "resolution",
             "render_every", "env_kwargs", "collect_wall_s", "content_hash")
@@ -272,8 +270,6 @@ def _dataset_facts(folder: Path, goal_offset: int) -> dict:
 
 def _model_facts(folder: Path, runs: Path) -> dict:
     """The trained model's folder, steps, wall time and final validation metrics."""
-    from envs.files import read_json
-
     s = read_json(folder / "summary.json", {}) or {}
     out = {"folder": str(folder.relative_to(runs))}
     out.update({k: v for k, v in s.items() if k in ("steps", "wall_s") or k.startswith("val/")})

@@ -35,7 +35,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from envs.files import read_json, write_json
-from harness.config import ConfigError, apply_overrides
+from envs.procs import tree_rss
+from harness.config import ConfigError, apply_overrides, from_dict
+from harness.runs import dataset_dir, eval_dir, model_dir, probe_dir
 
 MEASURE_DIR = "measure"
 """Per-job measurements, ``<rehearsal folder>/measure/<artifact folder name>.json``."""
@@ -172,8 +174,6 @@ def measured_job(kind: str, cfg_dict: dict, method: str, seed: int, runs: str) -
     normal job, measured; the measurement is written to ``<runs>/measure/<folder>.json``."""
     import torch  # noqa: F401  (in the base memory, as in every stage process)
 
-    from harness.config import from_dict
-    from harness.runs import dataset_dir, eval_dir, model_dir, probe_dir
     from harness.scheduler import _run_job
 
     pid = os.getpid()
@@ -182,8 +182,6 @@ def measured_job(kind: str, cfg_dict: dict, method: str, seed: int, runs: str) -
     stop = threading.Event()
 
     def sample():
-        from envs.procs import tree_rss
-
         while not stop.wait(0.2):
             peak["tree"] = max(peak["tree"], tree_rss(pid))
             peak["self"] = max(peak["self"], _rss(pid))
@@ -559,7 +557,6 @@ def rehearse(name: str, *, preset: str, runs: Path, envs: list[str] | None = Non
         wall = time.perf_counter() - t0
         if failures:
             raise RehearsalFailed("; ".join(f"{k}: {v}" for k, v in failures.items()))
-    from harness.runs import dataset_dir
 
     measurements = {}
     for j in todo:

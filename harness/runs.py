@@ -32,7 +32,11 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+from envs import POLICY_FIELDS
 from harness.config import Config, stable_hash, to_dict
+from models.methods import METHODS, REFERENCES, model_fields
+from models.methods import method as spec_of
+from probes.features import FEATURES_VERSION
 
 DEFAULT_RUNS = "runs"
 TRAIN_RUNTIME = ("num_workers", "threads", "val_every", "val_batches", "final_val_batches",
@@ -86,8 +90,6 @@ def writable_folder(path: Path, what: str = "folder", option: str = "--runs") ->
 def data_key(cfg: Config) -> dict:
     """What determines a dataset: the data fields, less the worker count (the data are identical)
     and the policy parameters that its policy does not read."""
-    from envs import POLICY_FIELDS
-
     d = to_dict(cfg.data)
     d.pop("workers")
     if d.get("render", True):  # datasets with frames keep the keys they had before the option
@@ -102,9 +104,6 @@ def data_key(cfg: Config) -> dict:
 def model_key(cfg: Config, method: str, seed: int) -> dict:
     """The data key, the ``model`` fields the method reads, its own section, the ``train``
     fields that change the weights, the seed, and the key of the model it trains on."""
-    from models.methods import method as spec_of
-    from models.methods import model_fields
-
     spec = spec_of(method)
     model = model_fields(method, to_dict(cfg.model))
     train = {k: v for k, v in to_dict(cfg.train).items() if k not in TRAIN_RUNTIME}
@@ -120,8 +119,6 @@ def model_key(cfg: Config, method: str, seed: int) -> dict:
 def eval_key(cfg: Config, method: str, seed: int) -> dict:
     """The model's key (a reference row: the data key and frame skip), the ``plan`` fields the
     method reads and the protocol fields."""
-    from models.methods import METHODS, REFERENCES
-
     if method in REFERENCES:
         model = {"data": data_key(cfg), "method": method, "frame_skip": cfg.model.frame_skip}
         fields: tuple[str, ...] = ()
@@ -135,8 +132,6 @@ def eval_key(cfg: Config, method: str, seed: int) -> dict:
 
 
 def probe_key(cfg: Config, method: str, seed: int) -> dict:
-    from probes.features import FEATURES_VERSION
-
     return {"model": model_key(cfg, method, seed), "probe": to_dict(cfg.probe),
             "features_version": FEATURES_VERSION}
 

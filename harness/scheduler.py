@@ -33,14 +33,17 @@ from dataclasses import dataclass
 from multiprocessing import connection, get_context
 from pathlib import Path
 
+from envs import ENVS
 from envs.config import ConfigError
-from envs.dataset import DatasetError
+from envs.dataset import DatasetError, TrajectoryDataset
 from envs.files import ArtifactError, DiskFull, disk_full, is_disk_full
 from envs.procs import stop_processes, stop_with_parent, task, tree_rss, worker_init
 from harness.config import Config, check_cell, from_dict, to_dict
+from harness.logs import quiet_libraries
 from harness.progress import Bar, console
 from harness.runs import dataset_dir, eval_dir, model_dir, probe_dir
 from harness.stages import is_done, run_stage
+from models.methods import METHODS
 
 
 @dataclass(frozen=True)
@@ -109,8 +112,6 @@ def chain_first(jobs: list[Job]) -> list[Job]:
 def cell_jobs(cfg: Config, method: str, seed: int, runs: Path, final: str) -> list[Job]:
     """The jobs that build one cell's ``final`` artifact (collect, train, eval or probe) and its
     inputs, in dependency order. A reference row (random, noop) needs only the dataset."""
-    from models.methods import METHODS
-
     check_cell(cfg, method, final)
     data = Job("collect", cfg, dataset_dir(cfg, runs))
     if final == "collect":
@@ -147,7 +148,6 @@ def _run_job(kind: str, cfg_dict: dict, method: str, seed: int, runs: str) -> fl
     import torch
 
     torch.set_num_threads(1)
-    from harness.logs import quiet_libraries
 
     quiet_libraries()
     t0 = time.perf_counter()
@@ -344,8 +344,6 @@ def preflight(jobs: list[Job], devices: bool = True) -> None:
     model's run folder and checkpoint; with ``devices``, that this machine has the devices of
     the trainings still to do (not where other machines train them, as on a cluster). Raises
     :class:`Fatal` naming the damaged file or the missing device."""
-    from envs import ENVS
-    from envs.dataset import TrajectoryDataset
     from models.checkpoints import CheckpointError, read_checkpoint
     from models.devices import check_devices
 

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from envs import ENVS
 from envs.files import read_json, remove_temporaries, write_json, write_parquet
 from harness.config import Config, stable_hash
 from harness.progress import Bar
@@ -31,6 +32,8 @@ from harness.runs import (
     probe_key,
     provenance,
 )
+from models.methods import METHODS, load
+from models.methods import method as spec_of
 
 STAGES = ("collect", "train", "eval", "probe")
 
@@ -53,7 +56,6 @@ def is_done(kind: str, folder: Path) -> bool:
 
 def open_dataset(cfg: Config, runs: Path, verify: bool = True):
     """The collected dataset of ``cfg`` (memory-mapped); MissingInput if it is not collected."""
-    from envs import ENVS
     from envs.dataset import TrajectoryDataset
 
     path = dataset_dir(cfg, runs)
@@ -93,7 +95,6 @@ def train(cfg: Config, method: str, seed: int, runs: Path) -> Path:
     """Train ``method`` (seed ``seed``) on the dataset of ``cfg`` unless a finished run exists;
     return the run folder. A method that trains on another model (GC-IDM on LeWM) needs that
     model finished."""
-    from models.methods import method as spec_of
     from models.train import train as train_model
 
     spec = spec_of(method)
@@ -124,7 +125,6 @@ def evaluate(cfg: Config, method: str, seed: int, runs: Path) -> Path:
     )
     from models.checkpoints import load_module
     from models.devices import device_label, run_device
-    from models.methods import METHODS, load
     from models.planners import reference_planner
 
     out = eval_dir(cfg, method, seed, runs)

@@ -28,10 +28,18 @@ import numpy as np
 from pydantic import Field
 
 from envs.config import ConfigError, Section, parse
-from envs.libero import N_TASKS, TASKS
-from envs.libero_demos import LiberoDataConfig
+from envs.files import read_json, write_json, write_parquet
+from envs.libero import N_TASKS, TASKS, LiberoGoal
+from envs.libero_demos import LiberoDataConfig, collect_demos, stop_workers
+from envs.libero_scripted import SCRIPT_VERSION
+from envs.libero_venv import unavailable_reason
+from harness.config import _raw, stable_hash, to_dict
+from harness.progress import Bar
+from harness.runs import TRAIN_RUNTIME, artifact_lock, provenance, suffixed
 from models.config import TrainConfig
-from models.libero import METHODS, LiberoModelConfig
+from models.libero import METHODS, LiberoModelConfig, LiberoPolicy, load
+from models.libero import train as train_model
+from reports.schema import results_meta
 
 EXPERIMENT = "table2"
 NOT_COMPARABLE = ("scripted demonstrations, reduced evaluation: not comparable to the "
@@ -106,8 +114,6 @@ def _preset(name: str) -> dict[str, dict[str, Any]]:
 def make_config(preset: str = "quick", overrides: list[str] | tuple[str, ...] = ()
                 ) -> Table2Config:
     """The resolved Table 2 config of a preset with ``section.field=value`` overrides."""
-    from harness.config import _raw
-
     d = {"preset": preset, **_preset(preset)}
     for item in overrides or ():
         if "=" not in item:
@@ -137,22 +143,16 @@ def make_config(preset: str = "quick", overrides: list[str] | tuple[str, ...] = 
 
 # --- keys and folders ---------------------------------------------------------------------------
 def _hash(obj) -> str:
-    from harness.config import stable_hash
-
     return stable_hash(obj)
 
 
 def data_key(cfg: Table2Config) -> dict:
-    from envs.libero_scripted import SCRIPT_VERSION
-
     d = cfg.data.model_dump(mode="json")
     d.pop("workers")
     return {"env": "libero_goal", "data": d, "schema": 1, "script": SCRIPT_VERSION}
 
 
 def model_key(cfg: Table2Config, method: str, seed: int) -> dict:
-    from harness.runs import TRAIN_RUNTIME
-
     train = {k: v for k, v in cfg.train.model_dump(mode="json").items()
              if k not in TRAIN_RUNTIME}
     return {"data": data_key(cfg), "method": method, "model": cfg.model.model_dump(mode="json"),
@@ -183,10 +183,6 @@ def eval_dir(cfg: Table2Config, method: str, seed: int, runs: Path) -> Path:
 
 # --- the stages ---------------------------------------------------------------------------------
 def collect(cfg: Table2Config, runs: Path) -> Path:
-    from envs.libero_demos import collect_demos
-    from harness.progress import Bar
-    from harness.runs import artifact_lock
-
     out = dataset_dir(cfg, runs)
     if (out / "manifest.json").exists():
         return out
@@ -199,9 +195,6 @@ def collect(cfg: Table2Config, runs: Path) -> Path:
 
 def train(cfg: Table2Config, method: str, seed: int, runs: Path) -> Path:
     from envs.dataset import TrajectoryDataset
-    from envs.files import read_json
-    from harness.runs import artifact_lock
-    from models.libero import train as train_model
 
     out = model_dir(cfg, method, seed, runs)
 
@@ -228,9 +221,6 @@ def init_states(cfg: Table2Config, task: int, eval_seed: int) -> np.ndarray:
 def run_task(cfg_d: dict, method: str, seed: int, task: int, runs: str) -> list[dict]:
     """Evaluate one (method, training seed, task) over every eval seed; a pool worker."""
     import torch
-
-    from envs.libero import LiberoGoal
-    from models.libero import LiberoPolicy, load
 
     cfg = parse(Table2Config, cfg_d)
     torch.set_num_threads(1)
@@ -262,10 +252,6 @@ def run_task(cfg_d: dict, method: str, seed: int, task: int, runs: str) -> list[
 def evaluate(cfg: Table2Config, method: str, seed: int, runs: Path, pool=None) -> Path:
     """Every task of one (method, training seed); ``episodes.parquet`` in its eval folder."""
     import pandas as pd
-
-    from envs.files import read_json, write_json, write_parquet
-    from harness.config import to_dict
-    from harness.runs import artifact_lock, provenance
 
     out = eval_dir(cfg, method, seed, runs)
     if (read_json(out / "status.json", {}) or {}).get("state") == "done":
@@ -305,8 +291,6 @@ def evaluate(cfg: Table2Config, method: str, seed: int, runs: Path, pool=None) -
 
 # --- the experiment -----------------------------------------------------------------------------
 def results_dir(cfg: Table2Config, runs: Path, overrides) -> Path:
-    from harness.runs import suffixed
-
     extra = {"overrides": list(overrides)} if overrides else {}
     return Path(runs) / "results" / suffixed(f"{EXPERIMENT}-{cfg.preset}", extra)
 
@@ -318,12 +302,6 @@ def run(preset: str = "quick", runs: Path = Path("runs"), *, methods: list[str] 
     from multiprocessing import get_context
 
     import pandas as pd
-
-    from envs.files import read_json, write_json, write_parquet
-    from envs.libero_demos import stop_workers
-    from envs.libero_venv import unavailable_reason
-    from harness.config import to_dict
-    from reports.schema import results_meta
 
     cfg = make_config(preset, overrides)
     methods = list(methods or METHODS)

@@ -11,7 +11,7 @@ from typing import Literal
 
 from pydantic import Field, model_validator
 
-from envs.config import Section
+from envs.config import ConfigError, Section
 
 PIXEL_ENCODERS = ("cnn", "vit_tiny")
 """``model.encoder`` values that read frames."""
@@ -213,8 +213,6 @@ def check_logger(name: str) -> None:
     """A ConfigError naming the extra to install when ``train.logger=name`` cannot import its
     package."""
     import importlib.util
-
-    from envs.config import ConfigError
 
     mods = LOGGER_EXTRAS.get(name, ())
     if mods and not any(importlib.util.find_spec(m) for m in mods):

@@ -28,7 +28,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from envs.config import parse
+from models.checkpoints import load_module
 from models.config import GCIDMConfig, PlanConfig
+from models.lewm import LeWMModule
 from models.lit import R2, WorldModelModule
 from models.planners import observations
 
@@ -118,7 +120,6 @@ class GCIDMModule(GoalIDMBase):
                          total_steps=total_steps, obs_dim=obs_dim, obs_angles=obs_angles)
         self.cfg = c = parse(GCIDMConfig, gcidm, "gcidm")
         self.segment = c.segment
-        from models.lewm import LeWMModule
 
         self.lewm = LeWMModule(**dict(lewm_hparams))
         self.lewm.requires_grad_(False)
@@ -148,8 +149,6 @@ class GCIDMModule(GoalIDMBase):
         """The GC-IDM module to train: the finished LeWM run ``trains_on`` loaded, frozen and
         copied inside (the action statistics, set by ``train``, are those of the same dataset
         as LeWM's)."""
-        from models.checkpoints import load_module
-
         if trains_on is None:
             raise ValueError("GC-IDM trains on a finished LeWM run; none given")
         lewm = load_module(trains_on)

@@ -46,6 +46,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from envs.config import parse
+from models.cem import cem
 from models.config import LeWMConfig, PlanConfig
 from models.lit import R2, WorldModelModule
 from models.planners import observations
@@ -325,8 +326,6 @@ class CEMPlanner:
 
     @torch.no_grad()
     def plan(self, ctx) -> np.ndarray:
-        from models.cem import cem
-
         mod, p = self.module, self.cfg
         cur, goal = observations(ctx, self.source)
         n = len(cur)

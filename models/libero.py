@@ -39,6 +39,8 @@ from pydantic import Field
 from torch import nn
 
 from envs.config import Section, parse
+from envs.files import read_json, write_json
+from envs.libero_demos import episode_tasks
 from models.config import TrainConfig
 from models.encoders import CNNEncoder, LatentNorm, ViTEncoder
 from models.lit import adamw_warmup_cosine
@@ -290,7 +292,6 @@ class LiberoDataModule(L.LightningDataModule):
     def __init__(self, ds, cfg: LiberoModelConfig, batch_size: int, val_frac: float, seed: int):
         super().__init__()
         from envs.dataset import SegmentView
-        from envs.libero_demos import episode_tasks
 
         self.ds, self.bs, self.seed = ds, batch_size, seed
         self.view = SegmentView(ds, cfg.frame_skip, cfg.segment, cfg.history)
@@ -350,8 +351,6 @@ def train(method: str, ds, out: Path, *, model: LiberoModelConfig, train: TrainC
           seed: int) -> Path:
     """Train ``method`` on the demonstrations ``ds`` into ``out`` (config.json, model.pt,
     summary.json, status.json); a finished run is returned as it is."""
-    from envs.files import read_json, write_json
-
     out = Path(out)
     if (read_json(out / "status.json", {}) or {}).get("state") == "done" and \
             (out / "model.pt").exists():

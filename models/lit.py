@@ -8,6 +8,7 @@ import math
 import lightning as L
 import torch
 
+from envs import env_spec
 from envs.config import parse
 from models.config import STATE_ENCODERS, ModelConfig, RWMConfig, TrainConfig
 from models.encoders import Encoder
@@ -189,7 +190,6 @@ class WorldModelModule(L.LightningModule):
         """Track a linear state probe at every validation (the env's angles from its spec)."""
         if dm is None:
             return
-        from envs import env_spec
 
         self.state_probe = LinearStateProbe(tuple(env_spec(dm.ds.env).probe_angles))
 

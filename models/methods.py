@@ -12,6 +12,9 @@ from __future__ import annotations
 import importlib
 from dataclasses import dataclass
 
+from envs import env_spec
+from models.config import PIXEL_ENCODERS
+
 
 @dataclass(frozen=True)
 class Method:
@@ -82,19 +85,14 @@ def method(name: str) -> Method:
 def reads_frames(name: str, model) -> bool:
     """Whether the method, with the ``model`` section ``model``, reads frames (a pixel
     encoder), rather than probe states (a state encoder, the state oracles)."""
-    from models.config import PIXEL_ENCODERS
-
     return "encoder" not in method(name).ignores and model.encoder in PIXEL_ENCODERS
 
 
 def encoder_inputs(name: str, model, env: str) -> dict:
     """The constructor arguments a method's state encoder needs (the env's probe-state size and
     angle indices); none for pixel encoders and the oracles."""
-    from models.config import PIXEL_ENCODERS
-
     if "encoder" in method(name).ignores or model.encoder in PIXEL_ENCODERS:
         return {}
-    from envs import env_spec
 
     spec = env_spec(env)
     return {"obs_dim": spec.probe_state_dim, "obs_angles": tuple(spec.probe_angles)}

@@ -23,11 +23,13 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from envs import env_spec
 from envs.config import parse
 from models.config import GCIDMConfig, RWMConfig
 from models.encoders import StateFeatures, feature_dim
 from models.gcidm import GoalIDM, GoalIDMBase
 from models.lit import R2, WorldModelModule, segment_lengths
+from models.planners import PathPlanner
 from models.rwm import IDM, rwm_losses
 
 
@@ -53,8 +55,6 @@ class OracleModule(WorldModelModule):
     def for_training(cls, kwargs: dict, trains_on=None, dm=None) -> OracleModule:
         """The module to train on ``dm``: its probe-state layout from the env's spec, the
         feature statistics fitted on the training rows."""
-        from envs import env_spec
-
         if dm is None:
             raise ValueError("the state oracle needs its DataModule to fit its features")
         spec = env_spec(dm.ds.env)
@@ -132,8 +132,6 @@ class OracleGCModule(GoalIDMBase):
 def oracle_planner(module: OracleModule, plan, *, seed: int = 0, device="cpu"):
     """RWM's PathPlanner (``plan.h``, ``plan.horizon``) on probe states instead of images
     (deterministic: ``seed`` is not used)."""
-    from models.planners import PathPlanner
-
     module = module.to(device).eval()
 
     def encode(states):

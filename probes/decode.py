@@ -19,6 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
+from envs import make_env
+
 GREY, BLACK, GREEN = (170, 170, 170), (0, 0, 0), (40, 170, 60)
 
 
@@ -115,8 +117,6 @@ def decode_strip(env_name: str, ds, feats, state_probe, episodes: np.ndarray, pa
                  segment_id: int | None = None) -> dict:
     """Render the decoding strip of one segment (default: ``choose_segment`` over
     ``episodes``, the validation episodes) to ``path``; return what was drawn."""
-    from envs import make_env
-
     m = choose_segment(feats, ds.probe_state, ds.episode, episodes) if segment_id is None \
         else int(segment_id)
     if m < 0:

@@ -32,6 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
+from envs.files import write_json
+
 FEATURES_VERSION = 1
 ALL_ROWS_MAX = 60_000
 """Encode every row (all frame-skip phases) when the dataset has at most this many rows."""
@@ -250,8 +252,6 @@ def extract(module, ds, *, frame_skip: int, segment: int, all_rows: bool | None 
 def save(path: Path, feats: Features, meta: dict) -> None:
     """features.npz (atomic) with a features.json beside it."""
     import os
-
-    from envs.files import write_json
 
     path.parent.mkdir(parents=True, exist_ok=True)
     ix = feats.index

@@ -29,9 +29,13 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from envs import env_spec
+from envs.dataset import sha256_file
 from envs.files import read_json, write_json
+from models.checkpoints import load_module
 from probes import features as F
 from probes.config import ProbeConfig
+from probes.decode import decode_strip
 from probes.probe import evaluate_probe, fit_probe
 
 SPLIT_SEED = 0
@@ -39,8 +43,6 @@ SPLIT_SEED = 0
 
 def features_key(run_dir: Path, ds, frame_skip: int, segment: int, all_rows: bool) -> dict:
     """What the features of a checkpoint on a dataset depend on."""
-    from envs.dataset import sha256_file
-
     return {"version": F.FEATURES_VERSION, "checkpoint_sha256":
             sha256_file(Path(run_dir) / "model.ckpt")[:16], "dataset": ds.content_hash,
             "all_rows": bool(all_rows), "frame_skip": frame_skip, "segment": segment}
@@ -67,8 +69,6 @@ def _split_mask(rows: np.ndarray, episode: np.ndarray, eps: np.ndarray) -> np.nd
 
 
 def _names(ds, env: str, frame_skip: int) -> tuple[list[str], list[str]]:
-    from envs import env_spec
-
     spec = env_spec(env)
     state = list(spec.probe_state_names)
     if len(state) != ds.probe_state.shape[1]:
@@ -127,9 +127,6 @@ def probe(pcfg: ProbeConfig, run_dir: Path, ds, out: Path, *, seed: int, feature
     """Probe the encoder of the finished run ``run_dir`` on ``ds``: the tidy rows, with the
     probe settings; writes ``decode.png`` and ``decode.json`` into ``out``. The encoder runs on
     ``device`` (default: the CPU), ``progress(done, total)`` follows the encoding."""
-    from models.checkpoints import load_module
-    from probes.decode import decode_strip
-
     run_dir, out = Path(run_dir), Path(out)
     module = load_module(run_dir, device or "cpu")
     feats = ensure_features(module, run_dir, ds, Path(features), device=device,

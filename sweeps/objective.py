@@ -26,17 +26,21 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 from harness.config import Config, apply_overrides, make_config, stable_hash
+from harness.runs import eval_key, model_dir, model_key
+from harness.scheduler import build, cell_jobs, merge
+from harness.stages import is_done
+from reports.aggregate import per_checkpoint
 from sweeps.studies import Study
 
 
 def cell_sr(episodes) -> tuple[float, float]:
-    """(SR %, hard-goal SR %) of one (env, training seed) cell: the mean over eval seeds of the
-    per-eval-seed success rate (the protocol of reports/aggregate.py)."""
-    sr = float(episodes.groupby("eval_seed").success.mean().mean() * 100)
-    hard = episodes[episodes.hard]
-    sr_hard = float(hard.groupby("eval_seed").success.mean().mean() * 100) if len(hard) \
-        else math.nan
-    return sr, sr_hard
+    """(SR %, hard-goal SR %) of one (env, training seed) cell, aggregated as the report does
+    (``reports.aggregate.per_checkpoint``: the mean over eval seeds of the per-eval-seed
+    success rate)."""
+    one = episodes.assign(env="", method="", train_seed=0)
+    sr = float(per_checkpoint(one).sr.iloc[0])
+    hard = per_checkpoint(one, hard_only=True)
+    return sr, float(hard.sr.iloc[0]) if len(hard) else math.nan
 
 
 @dataclass(frozen=True)
@@ -59,10 +63,6 @@ class Objective:
     def __call__(self, trial) -> float:
         import optuna
         import pandas as pd
-
-        from harness.runs import eval_key, model_dir, model_key
-        from harness.scheduler import cell_jobs, merge
-        from harness.stages import is_done
 
         runs, method = Path(self.runs), self.study.method
         params = self.study.suggest(trial)
@@ -125,8 +125,6 @@ class _StageLog:
             self.trial.set_user_attr("stage_s", self.times)
 
     def build(self, cfg: Config, method: str, seed: int, runs: Path) -> Path:
-        from harness.scheduler import build
-
         return build(cfg, method, seed, runs, "eval", on_start=self.started, on_end=self.ended)
 
 

@@ -11,6 +11,7 @@ from typing import Any
 
 from sweeps.counts import counts, params_key, trial_id, trial_params
 from sweeps.liveness import worker_alive
+from sweeps.storage import retry_callback
 from sweeps.studies import Study
 
 STALE_NO_OWNER_S = 120
@@ -26,8 +27,6 @@ def reap(study, storage, rdb: bool) -> list[int]:
     import optuna
     from optuna.exceptions import UpdateFinishedTrialError
     from optuna.trial import TrialState
-
-    from sweeps.storage import retry_callback
 
     running = study.get_trials(deepcopy=False, states=(TrialState.RUNNING,))
     if not running:

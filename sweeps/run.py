@@ -41,9 +41,15 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from envs import env_name
 from harness.config import DEFAULT_PRESET, apply_overrides, make_config
+from harness.runs import runs_root
 from sweeps.counts import counts, params_key, trial_params, trials_table
+from sweeps.objective import make_objective
+from sweeps.progress import snapshot
 from sweeps.recovery import Recovery, fail_orphans, recover, watchable
+from sweeps.storage import GRACE_S, HEARTBEAT_S, is_rdb, open_storage, resolve, study_key
+from sweeps.storage import sweep_dir as sweep_folder
 from sweeps.studies import Study, StudyError, get_study
 from sweeps.trials import POLL_S, HostLock, work, work_study
 from sweeps.worker import Interrupted, WorkerTask, spawn_workers, stop_signals
@@ -142,13 +148,6 @@ def run_sweep(study: str | Study = "default", *, preset: str = DEFAULT_PRESET,
     target was reached.
     """
     import optuna
-
-    from envs import env_name
-    from harness.runs import runs_root
-    from sweeps.objective import make_objective
-    from sweeps.progress import snapshot
-    from sweeps.storage import GRACE_S, HEARTBEAT_S, is_rdb, open_storage, resolve, study_key
-    from sweeps.storage import sweep_dir as sweep_folder
 
     t0 = time.perf_counter()
     definition = get_study(study) if isinstance(study, str) else study.validate()

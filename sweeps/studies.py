@@ -25,6 +25,7 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any
 
+from envs import env_name
 from harness.config import (
     DEFAULT_PRESET,
     PAPER_TRAIN_SEEDS,
@@ -35,6 +36,7 @@ from harness.config import (
     make_config,
 )
 from harness.experiments import H_VALUES, LOSS_SETS, loss_set_overrides
+from models.methods import METHODS
 
 SEED_PARAM = "seed"
 LOSS_SET_PARAM = "loss_set"
@@ -172,8 +174,6 @@ class Study:
 
     # --- validation -------------------------------------------------------------------------
     def validate(self) -> Study:
-        from envs import env_name
-
         if not self.name or any(c in self.name for c in "/\\ "):
             raise StudyError(f"bad study name {self.name!r}")
         if not self.envs:
@@ -184,7 +184,6 @@ class Study:
             except ValueError as err:
                 raise StudyError(f"study {self.name!r}: {err}") from None
         validate_space(self.space, self.envs[0])
-        from models.methods import METHODS
 
         if self.method not in METHODS:
             raise StudyError(f"unknown method {self.method!r}; choose from {', '.join(METHODS)}")

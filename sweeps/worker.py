@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from envs.procs import stop_with_parent
+from sweeps.storage import open_storage
 from sweeps.studies import Study
 from sweeps.trials import POLL_S, HostLock, work, work_study
 
@@ -77,8 +78,6 @@ def _log_to(path: Path, index: int) -> None:
 
 def _worker_main(task: WorkerTask) -> None:
     """Entry point of a spawned worker process."""
-    from sweeps.storage import open_storage
-
     _log_to(task.log, task.index)
     for s in (signal.SIGTERM, signal.SIGINT):
         signal.signal(s, _on_stop_signal)

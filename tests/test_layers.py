@@ -15,13 +15,15 @@ ALLOWED = {
     "models": {"envs"},
     "probes": {"models", "envs"},
     "harness": {"probes", "models", "envs", "reports"},
-    "sweeps": {"harness", "probes", "models", "envs"},
+    "sweeps": {"harness", "probes", "models", "envs", "reports"},
     "reports": set(),
 }
 """What each package may import of ours (the CLI, ``harness/cli*.py``, may import everything).
 ``harness`` imports of ``reports`` only its schema (:data:`HARNESS_READS`)."""
 HARNESS_READS = {"reports.schema"}
 """The modules of ``reports`` the harness may import: the results contract it writes."""
+SWEEPS_READS = {"reports.schema", "reports.aggregate"}
+"""...and the sweeps: the contract, and the one aggregation of success rates (pandas only)."""
 
 
 def _imports(path: Path) -> set[str]:
@@ -85,8 +87,9 @@ def test_imports_point_down(package):
         if package == "harness" and path.name.startswith("cli"):
             continue
         wrong = (_imports(path) & set(OURS)) - ALLOWED[package] - {package}
-        if package == "harness" and "reports" in _imports(path):
-            extra = _modules(path, "reports") - HARNESS_READS
+        if package in ("harness", "sweeps") and "reports" in _imports(path):
+            reads = HARNESS_READS if package == "harness" else SWEEPS_READS
+            extra = _modules(path, "reports") - reads
             if extra:
                 wrong = wrong | extra
         if wrong:

@@ -3,6 +3,7 @@ journal-file storage, the in-process harness objective, and the closed-loop expe
 
 from __future__ import annotations
 
+import math
 import os
 import socket
 import subprocess
@@ -241,3 +242,19 @@ def test_closeloop_smoke_trains_once(tmp_path):
     meta = read_json(out / "meta.json")
     assert meta["failures"] == {} and meta["protocol"]["plan.h"] == [5, 10, 15, 20, 25]
     assert meta["cells"]["tworoom-rwm-s3072-h10"]["config"]["plan"]["h"] == 10
+
+
+def test_cell_sr_is_the_reports_aggregation():
+    """A trial's SR of a cell is the report's: the mean over eval seeds of each seed's SR."""
+    import pandas as pd
+
+    from reports.aggregate import per_checkpoint
+    from sweeps.objective import cell_sr
+
+    ep = pd.DataFrame({"eval_seed": [0, 0, 0, 0, 1, 1], "success": [1, 1, 1, 0, 0, 1],
+                       "hard": [True, False, True, False, True, True]})
+    sr, hard = cell_sr(ep)
+    assert sr == pytest.approx((75.0 + 50.0) / 2) and hard == pytest.approx((100.0 + 50.0) / 2)
+    rows = ep.assign(env="pusht", method="rwm", train_seed=0)
+    assert sr == pytest.approx(float(per_checkpoint(rows).sr.iloc[0]))
+    assert math.isnan(cell_sr(ep.assign(hard=False))[1])
