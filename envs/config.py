@@ -89,7 +89,7 @@ class DataConfig(Section):
     """Env steps per episode (each episode stores episode_steps + 1 observations)."""
     resolution: int = Field(64, ge=16, le=1024)
     """Image side in pixels (64 for the CPU presets, 224 for the paper preset)."""
-    seed: int = Field(0, ge=0)
+    seed: int = Field(0, ge=0, lt=2**32)
     """Collection seed: the same seed gives identical data, whatever the number of workers."""
     workers: int = Field(2, ge=1)
     """Parallel collection processes (not part of the dataset's key: the data are identical)."""

@@ -45,7 +45,8 @@ DEFAULT_PRESET = "quick"
 PAPER_TRAIN_SEEDS: tuple[int, ...] = (0, 42, 3072)
 """The paper's training seeds (INTACT)."""
 
-Seed = Annotated[int, Field(ge=0)]
+Seed = Annotated[int, Field(ge=0, lt=2**32)]
+"""A training or eval seed: what numpy's and torch's generators all accept (below 2^32)."""
 
 
 class EvalConfig(Section):
@@ -68,6 +69,14 @@ class EvalConfig(Section):
     """Parallel environments per evaluation (the encoder is batched across them)."""
     strips: int = Field(3, ge=0)
     """Episodes per (env, method) drawn into the strip image."""
+
+    @field_validator("eval_seeds", "train_seeds")
+    @classmethod
+    def _distinct(cls, v: tuple[int, ...], info) -> tuple[int, ...]:
+        if len(set(v)) != len(v):  # a repeated seed would count its episodes twice
+            dup = sorted({s for s in v if v.count(s) > 1})
+            raise ValueError(f"eval.{info.field_name} repeats {', '.join(map(str, dup))}")
+        return v
 
 
 class Config(Section):

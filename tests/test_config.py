@@ -126,3 +126,21 @@ def test_hash_changes_with_config():
     b = apply_overrides(a, ["rwm.lambda_enc=0.5"])
     assert stable_hash(a) != stable_hash(b)
     assert stable_hash(a) == stable_hash(make_config("smoke", "pusht"))
+
+
+@pytest.mark.parametrize("override, message", [
+    ("eval.eval_seeds=0,1,0", "eval.eval_seeds repeats 0"),
+    ("eval.train_seeds=42,42", "eval.train_seeds repeats 42"),
+    ("eval.train_seeds=4294967296", "less than 4294967296"),
+    ("eval.eval_seeds=-1", "greater than or equal to 0"),
+    ("data.seed=4294967296", "less than 4294967296"),
+])
+def test_seeds_that_would_count_twice_or_fail_later_are_refused(override, message):
+    """A repeated eval seed would count its episodes twice; a seed of 2^32 or more fails in
+    numpy only after the collection: both are refused before anything runs."""
+    from harness.config import ConfigError, apply_overrides, make_config
+
+    with pytest.raises(ConfigError, match=message):
+        apply_overrides(make_config("smoke", "pusht"), [override])
+    assert apply_overrides(make_config("smoke", "pusht"), ["eval.eval_seeds=0,1"]).eval.eval_seeds \
+        == (0, 1)
