@@ -210,6 +210,12 @@ def plan(name: str, *, preset: str, runs: Path, envs: list[str] | None = None,
     rows = [m for m in method_list if m in METHODS] + [m for m in method_list if m in REFERENCES]
     rows += [m for m in REFERENCES if refs and m not in rows]
     explicit = any(o.split("=", 1)[0].strip() == "eval.train_seeds" for o in overrides)
+    varied = {o.split("=", 1)[0].strip() for extra in spec.tags.values() for o in extra}
+    clash = sorted(varied & {o.split("=", 1)[0].strip() for o in overrides})
+    if clash:  # the tags would set it again, while meta.json recorded the user's value
+        raise ConfigError(f"--set {', '.join(clash)}: {name} sets it itself in each of its cells "
+                          f"({', '.join(t for t in spec.tags if t)}); run another experiment "
+                          f"(table1) with that value")
     cfgs = {}
     for e in env_list:
         base = apply_overrides(make_config(preset, e), overrides)

@@ -244,6 +244,21 @@ def test_closeloop_smoke_trains_once(tmp_path):
     assert meta["cells"]["tworoom-rwm-s3072-h10"]["config"]["plan"]["h"] == 10
 
 
+@pytest.mark.parametrize("name, override", [("closeloop", "plan.h=7"),
+                                            ("table3", "rwm.loss_int=false"),
+                                            ("scaling", "train.max_steps=100")])
+def test_an_override_the_tags_set_again_is_refused(tmp_path, name, override):
+    """``--set plan.h=7`` on the closed-loop experiment would be overwritten by each tag's h
+    while meta.json recorded it: a one-line error instead."""
+    from harness.config import ConfigError
+    from harness.experiments import plan
+
+    key = override.split("=")[0]
+    with pytest.raises(ConfigError, match=f"--set {key}: {name} sets it itself"):
+        plan(name, preset="smoke", runs=tmp_path, overrides=[override])
+    plan(name, preset="smoke", runs=tmp_path, overrides=["eval.episodes=2"])  # others are fine
+
+
 def test_cell_sr_is_the_reports_aggregation():
     """A trial's SR of a cell is the report's: the mean over eval seeds of each seed's SR."""
     import pandas as pd
