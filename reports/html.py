@@ -24,7 +24,7 @@ from markupsafe import Markup
 from reports import bootstrap, claims, failures, figures, tables
 from reports import published as pub
 from reports.render import FORMATS, Table, render, to_html
-from reports.results import TRACK_LABEL, ResultSet, find, track_of, tracks
+from reports.results import TRACK_LABEL, ResultSet, find, ledger_rows, track_of, tracks
 
 EXPERIMENTS = ("table1", "table3", "closeloop", "probes", "scaling")
 """The paper's parts, always shown (with "no results yet" when missing); result folders of other
@@ -364,10 +364,12 @@ def ledger_context(found: list[ResultSet]) -> dict:
     picked = tracks(found) or {"pixels": {}}
     out = []
     for track, sets in picked.items():
-        rows = claims.ledger({k: v.df for k, v in sets.items()})
+        merged = {k: ledger_rows(found, v) for k, v in sets.items()}
+        rows = claims.ledger({k: df for k, (df, _) in merged.items()})
         out.append({"id": track, "title": track_title(track, sets) if len(picked) > 1 else "",
                     "rows": [c.__dict__ for c in rows], "summary": claims.summary(rows),
-                    "sources": {k: f"{v.name} (preset {v.preset})" for k, v in sets.items()}})
+                    "sources": {k: f"{' + '.join(merged[k][1])} (preset {v.preset})"
+                                for k, v in sets.items()}})
     return {"tracks": out, "summary": "; ".join(
                 (f"{t['title']}: " if t["title"] else "") + t["summary"] for t in out),
             "bootstrap": bootstrap.describe()}

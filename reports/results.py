@@ -130,3 +130,29 @@ def tracks(found: list[ResultSet]) -> dict[str, dict[str, ResultSet]]:
         if rs.usable:
             out.setdefault(track_of(rs), {}).setdefault(rs.experiment, rs)
     return {t: out[t] for t in TRACKS if t in out}
+
+
+def _protocol_key(rs: ResultSet) -> dict:
+    """A results folder's protocol without its training seeds (what rows must share to be
+    compared in one ledger)."""
+    return {k: v for k, v in rs.meta["protocol"].items() if k != "train_seeds"}
+
+
+def ledger_rows(found: list[ResultSet], primary: ResultSet) -> tuple[pd.DataFrame, list[str]]:
+    """The rows a ledger reads for ``primary``'s experiment: its own, plus the (env, method)
+    cells it lacks from the other usable folders of the same experiment, preset and protocol
+    (a method run on its own, such as ``--method gcidm``); and the names of the folders read."""
+    frames, names = [primary.df], [primary.name]
+    have = set(zip(primary.df["env"], primary.df["method"]))
+    for rs in found:
+        if (rs is primary or not rs.usable or rs.experiment != primary.experiment
+                or rs.preset != primary.preset or _protocol_key(rs) != _protocol_key(primary)):
+            continue
+        pairs = set(zip(rs.df["env"], rs.df["method"])) - have
+        if not pairs:
+            continue
+        keep = [(e, m) in pairs for e, m in zip(rs.df["env"], rs.df["method"])]
+        frames.append(rs.df[keep])
+        names.append(rs.name)
+        have |= pairs
+    return pd.concat(frames, ignore_index=True), names

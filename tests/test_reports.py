@@ -178,6 +178,38 @@ def test_results_are_read_from_meta_json_not_folder_names(tmp_path):
     assert "schema version 99" in results.read(found.path).error
 
 
+def test_the_ledger_reads_a_method_run_on_its_own(tmp_path):
+    """A method run in its own folder (``--method gcidm``) joins the ledger of the run that
+    covers most, when preset and protocol match; not when the protocol differs."""
+    import shutil
+
+    import pandas as pd
+
+    from reports import results
+
+    src = RUNS / "results" / "table1-smoke"
+    meta = json.loads((src / "meta.json").read_text())
+    rows = pd.read_parquet(src / "episodes.parquet")
+    for name, keep in (("main", rows.method != "gcidm"), ("gcidm", rows.method == "gcidm")):
+        out = tmp_path / "results" / f"table1-smoke-{name}"
+        shutil.copytree(src, out)
+        rows[keep].to_parquet(out / "episodes.parquet")
+        methods = [m for m in meta["methods"] if (m == "gcidm") == (name == "gcidm")]
+        (out / "meta.json").write_text(json.dumps({**meta, "methods": methods}))
+    found = results.find(tmp_path)
+    primary = results.tracks(found)["pixels"]["table1"]
+    assert primary.name == "table1-smoke-main" and "gcidm" not in set(primary.df.method)
+    df, names = results.ledger_rows(found, primary)
+    assert names == ["table1-smoke-main", "table1-smoke-gcidm"]
+    assert len(df) == len(rows) and set(df.method) == set(rows.method)
+    other = tmp_path / "results" / "table1-smoke-gcidm" / "meta.json"
+    changed = {**meta, "methods": ["gcidm"],
+               "protocol": {**meta["protocol"], "eval.budget": 40}}
+    other.write_text(json.dumps(changed))
+    df, names = results.ledger_rows(results.find(tmp_path), primary)
+    assert names == ["table1-smoke-main"] and "gcidm" not in set(df.method)
+
+
 def test_a_results_folder_off_the_schema_is_one_line(tmp_path):
     """meta.json of another shape, or rows without their stage's columns: the reader says which
     field or columns (``reports.schema``), and ``harness report`` stops with that line, exit 2."""
