@@ -110,14 +110,15 @@ def dataset_provenance(env_name: str, states: Array, probe: Array, actions: Arra
     }
 
 
-def provenance_for(folder: str | Path, goal_offset: int) -> dict:
+def provenance_for(folder: str | Path, goal_offset: int, manifest: dict | None = None) -> dict:
     """The provenance block of the dataset in ``folder`` for ``goal_offset``: the manifest's
     when it was computed for that offset, else computed from the data once and kept in
-    ``provenance-o<offset>.json`` beside the manifest (empty if the folder has no manifest)."""
+    ``provenance-o<offset>.json`` beside the manifest (empty if the folder has no manifest).
+    ``manifest``: the folder's manifest, when the caller has read it already."""
     from envs.dataset import MANIFEST, TrajectoryDataset
 
     folder = Path(folder)
-    m = read_json(folder / MANIFEST, {}) or {}
+    m = manifest if manifest is not None else (read_json(folder / MANIFEST, {}) or {})
     prov = m.get("provenance") or {}
     if not m or prov.get("goal_offset") == goal_offset:
         return prov

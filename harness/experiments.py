@@ -70,6 +70,11 @@ def loss_set_overrides(name: str) -> tuple[str, ...]:
                  for term, on in zip(("int", "enc", "consist"), flags))
 
 
+def override_key(override: str) -> str:
+    """The config key of a ``--set`` override (``plan.h`` of ``plan.h=7``)."""
+    return override.split("=", 1)[0].strip()
+
+
 # --- which training seeds an experiment runs -------------------------------------------------------
 SeedRule = Callable[[Config, bool], list[int]]
 """(config, whether the user set eval.train_seeds) -> the training seeds of the cells."""
@@ -110,6 +115,11 @@ class Experiment:
     seeds: SeedRule = all_train_seeds
     table: str = "tagged"
     """The table the report draws from its rows (``reports.schema.TABLE_KINDS``)."""
+
+    @property
+    def varied_keys(self) -> list[str]:
+        """The config keys its tags set (``plan.h`` for the closed-loop interval)."""
+        return sorted({override_key(o) for extra in self.tags.values() for o in extra})
     state_only: bool = False
     """Only on the state track (``model.encoder=mlp``): its datasets are too large to render."""
 
@@ -209,9 +219,9 @@ def plan(name: str, *, preset: str, runs: Path, envs: list[str] | None = None,
             raise ConfigError(f"unknown method {m!r} for {name}; choose from {', '.join(valid)}")
     rows = [m for m in method_list if m in METHODS] + [m for m in method_list if m in REFERENCES]
     rows += [m for m in REFERENCES if refs and m not in rows]
-    explicit = any(o.split("=", 1)[0].strip() == "eval.train_seeds" for o in overrides)
-    varied = {o.split("=", 1)[0].strip() for extra in spec.tags.values() for o in extra}
-    clash = sorted(varied & {o.split("=", 1)[0].strip() for o in overrides})
+    given = {override_key(o) for o in overrides}
+    explicit = "eval.train_seeds" in given
+    clash = sorted(set(spec.varied_keys) & given)
     if clash:  # the tags would set it again, while meta.json recorded the user's value
         raise ConfigError(f"--set {', '.join(clash)}: {name} sets it itself in each of its cells "
                           f"({', '.join(t for t in spec.tags if t)}); run another experiment "
@@ -270,7 +280,7 @@ def _dataset_facts(folder: Path, goal_offset: int) -> dict:
             "render_every", "env_kwargs", "collect_wall_s", "content_hash")
     out = {k: m[k] for k in keep if k in m}
     if "provenance" in m:
-        out["provenance"] = provenance_for(folder, goal_offset)
+        out["provenance"] = provenance_for(folder, goal_offset, m)
     return out
 
 
@@ -296,7 +306,7 @@ def run(p: Plan, runs: Path, workers: int = 2, cluster=None) -> Path:
 
         ex = Submitit(cluster)
     failures = run_jobs(p.jobs, runs, workers, title, executor=ex)
-    tag_keys = sorted({o.split("=", 1)[0] for extra in p.spec.tags.values() for o in extra})
+    tag_keys = p.spec.varied_keys
     p.out.mkdir(parents=True, exist_ok=True)
     frames, cells, datasets = [], {}, {}
     for c in p.cells:

@@ -512,6 +512,11 @@ def table2_spec(df: pd.DataFrame, meta: dict | None = None, with_published: bool
     return Table("table2", title, cols, blocks, notes, "ll" + "r" * (n_tasks + 2))
 
 
+def _scaling(df: pd.DataFrame, meta: dict) -> Table:
+    axis = scaling_axis(meta)
+    return scaling_spec(df, scaling_models(meta, axis), axis)
+
+
 TABLES: dict[str, Callable[..., list[Table]]] = {
     "table1": lambda df, meta, published, floors, floors_from: [
         table1_spec(df, with_published=published, floors=floors, floors_from=floors_from)],
@@ -519,8 +524,7 @@ TABLES: dict[str, Callable[..., list[Table]]] = {
     "table3": lambda df, *_: [table3_spec(df)],
     "closeloop": lambda df, *_: [closeloop_spec(df)],
     "probes": lambda df, *_: [probe_spec(df)],
-    "scaling": lambda df, meta, *_: [scaling_spec(df, scaling_models(meta, scaling_axis(meta)),
-                                                  scaling_axis(meta))],
+    "scaling": lambda df, meta, *_: [_scaling(df, meta)],
     "tagged": lambda df, meta, *_: [tagged_spec(df, meta.get("experiment", "results"))],
 }
 """Each kind of table (``reports.schema.TABLE_KINDS``; a results folder's ``meta["table"]``)
