@@ -102,9 +102,11 @@ def test_learned_methods_read_probe_states(state_runs, method):
     # steps 6 and 12 of 12) and once at the end on the whole split, with their share
     s = json.loads((run / "summary.json").read_text())
     assert s["val_s"] > 0 and s["final_val_s"] > 0
-    total = s["wall_s"] + s["final_val_s"]
     assert 0 < s["val_share"] < 1
-    assert s["val_share"] == pytest.approx((s["val_s"] + s["final_val_s"]) / total, abs=0.02)
+    # val_share is computed before wall_s is rounded to 0.1 s: compare within that rounding
+    val = s["val_s"] + s["final_val_s"]
+    lo, hi = (val / (s["wall_s"] + d + s["final_val_s"]) for d in (0.05, -0.05))
+    assert lo - 0.002 <= s["val_share"] <= hi + 0.002, (s["val_share"], lo, hi)
 
 
 def test_state_evaluation_draws_only_the_strip(monkeypatch):
