@@ -57,9 +57,9 @@ for _name, _id in ENVS.items():
         gym.register(id=_id, entry_point=_ENTRY[_name], disable_env_checker=True)
 
 TASK_ENVS: dict[str, str] = {"libero_goal": "rwm/LiberoGoal-v0"}
-"""Envs whose goal is a task id, not an image (``envs.libero``, Table 2's own runner
-``harness.table2``), so no goal-image experiment picks them up; the simulator runs in its own
-virtualenv (``harness libero setup``)."""
+"""Envs whose goal is a task id, not an image (``envs.libero``; Table 2, with its own config
+``harness.config.LiberoConfig``), so no goal-image experiment picks them up; the simulator runs
+in its own virtualenv (``harness libero setup``)."""
 if "rwm/LiberoGoal-v0" not in gym.registry:
     gym.register(id="rwm/LiberoGoal-v0", entry_point="envs.libero:LiberoGoal",
                  disable_env_checker=True)

@@ -340,14 +340,6 @@ def run_cmd(experiment: Annotated[str, typer.Argument(help="table1, table3, clos
         return
     cluster = _cluster_options(launcher, partition, gpus_per_job, cpus_per_job, mem_gb,
                                timeout_min, max_jobs, workers)
-    if experiment == "table2":  # LIBERO-Goal: its own runner (harness.table2)
-        if cluster is not None:
-            raise UsageError("table2 runs with --launcher local only (LIBERO's own "
-                             "virtualenv)")
-        from harness.cli_libero import run_table2
-
-        run_table2(preset, _runs(runs), methods=method, overrides=list(set_ or []))
-        return
     env = list(dict.fromkeys(env)) if env else env  # a repeated --env or --method counts once
     method = list(dict.fromkeys(method)) if method else method
     _run_experiment(experiment, _runs(runs), workers, cluster=cluster, preset=preset, envs=env,

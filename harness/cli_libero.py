@@ -1,5 +1,5 @@
-"""The LIBERO-Goal commands: ``harness libero setup`` (build the worker's virtualenv) and the
-runner behind ``harness run table2`` (collect, train, evaluate, print Table 2)."""
+"""The LIBERO-Goal commands: ``harness libero setup`` (build the worker's virtualenv) and
+``harness libero check``. Table 2 itself runs as every experiment: ``harness run table2``."""
 
 from __future__ import annotations
 
@@ -42,35 +42,3 @@ def check_cmd():
     typer.echo("versions: " + ", ".join(f"{k} {v}" for k, v in info["versions"].items()))
     for i, (name, lang) in enumerate(zip(info["tasks"], info["languages"])):
         typer.echo(f"T{i} {name}: {lang}")
-
-
-def run_table2(preset: str, runs: Path, *, methods: list[str] | None = None,
-               overrides: list[str] | None = None) -> Path:
-    """``harness run table2``: run it, print its table (published rows in their own block) and
-    the wall times; exit code 1 when a cell failed."""
-    from harness.logs import quiet_libraries
-    from harness.table2 import run
-    from reports import results, tables
-
-    quiet_libraries()
-    out = run(preset, runs, methods=methods, overrides=list(overrides or []), log=typer.echo)
-    rs = results.read(out)
-    if rs.usable or rs.meta.get("demo_success"):
-        import pandas as pd
-
-        from reports.render import to_text
-
-        for t in tables.experiment_tables(rs.df if rs.df is not None else pd.DataFrame(),
-                                          rs.meta):
-            typer.echo(to_text(t))
-    for stage, wall in rs.meta.get("stage_wall_s", {}).items():
-        typer.echo(f"wall {stage}: {wall} s")
-    failures = rs.meta.get("failures") or {}
-    for k, v in failures.items():
-        typer.echo(f"failed cell {k}: {v}", err=True)
-    typer.echo(f"results: {out / 'episodes.parquet'} ({rs.meta.get('wall_s')} s)")
-    if failures:
-        typer.echo(f"error: {len(failures)} cell(s) failed (listed above); completed cells are "
-                   "kept", err=True)
-        raise typer.Exit(1)
-    return out

@@ -20,11 +20,14 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, Field, field_validator, model_validator
 from pydantic.fields import FieldInfo
 
-from envs import DEFAULT_POLICY, MUJOCO_ENVS, check_policy, env_name
+from envs import DEFAULT_POLICY, MUJOCO_ENVS, TASK_ENVS, check_policy, env_name
 from envs.config import ConfigError, DataConfig, Section, parse
+from envs.libero import N_TASKS
+from envs.libero_demos import LiberoDataConfig
 from models.config import (
     GCIDMConfig,
     LeWMConfig,
+    LiberoModelConfig,
     ModelConfig,
     PlanConfig,
     RWMConfig,
@@ -34,7 +37,7 @@ from models.config import (
 from models.methods import METHODS
 from probes.config import ProbeConfig
 
-__all__ = ["ConfigError", "Config", "EvalConfig", "PRESETS", "DEFAULT_PRESET", "SECTIONS",
+__all__ = ["ConfigError", "Config", "EvalConfig", "LiberoConfig", "LiberoEvalConfig", "PRESETS", "DEFAULT_PRESET", "SECTIONS",
            "make_config", "apply_overrides", "check_cell", "field_info", "from_dict", "to_dict",
            "stable_hash", "describe"]
 
@@ -47,6 +50,14 @@ PAPER_TRAIN_SEEDS: tuple[int, ...] = (0, 42, 3072)
 
 Seed = Annotated[int, Field(ge=0, lt=2**32)]
 """A training or eval seed: what numpy's and torch's generators all accept (below 2^32)."""
+
+
+def distinct_seeds(v: tuple[int, ...], name: str) -> tuple[int, ...]:
+    """``v`` if no seed repeats (a repeated seed would count its episodes twice)."""
+    if len(set(v)) != len(v):
+        dup = sorted({s for s in v if v.count(s) > 1})
+        raise ValueError(f"eval.{name} repeats {', '.join(map(str, dup))}")
+    return v
 
 
 class EvalConfig(Section):
@@ -73,10 +84,7 @@ class EvalConfig(Section):
     @field_validator("eval_seeds", "train_seeds")
     @classmethod
     def _distinct(cls, v: tuple[int, ...], info) -> tuple[int, ...]:
-        if len(set(v)) != len(v):  # a repeated seed would count its episodes twice
-            dup = sorted({s for s in v if v.count(s) > 1})
-            raise ValueError(f"eval.{info.field_name} repeats {', '.join(map(str, dup))}")
-        return v
+        return distinct_seeds(v, info.field_name)
 
 
 class Config(Section):
@@ -122,6 +130,99 @@ class Config(Section):
 
 
 SECTIONS: tuple[str, ...] = tuple(k for k in Config.model_fields if k not in ("env", "preset"))
+
+
+# --- LIBERO-Goal (Table 2) ------------------------------------------------------------------------
+LIBERO_ENV = "libero_goal"
+"""The task-conditioned env of Table 2 (``envs.TASK_ENVS``): its config is :class:`LiberoConfig`."""
+LiberoPreset = Literal["smoke", "quick", "paper"]
+LIBERO_PRESETS: tuple[str, ...] = typing.get_args(LiberoPreset)
+
+
+class LiberoEvalConfig(Section):
+    """The LIBERO-Goal evaluation protocol (RC-aux's: LIBERO's checker, 50 episodes per task,
+    at most 600 steps)."""
+
+    episodes: int = Field(50, ge=1)
+    """Episodes per task and eval seed."""
+    max_steps: int = Field(600, ge=1)
+    """Env steps per episode at most (after the settling wait)."""
+    wait_steps: int = Field(10, ge=0)
+    """No-op steps after the reset while the objects settle (LIBERO's evaluation: 10)."""
+    h: int = Field(5, ge=1)
+    """Closed-loop interval: env steps executed between two replans (a multiple of the model's
+    frame skip keeps the latent history on the model-step grid)."""
+    eval_seeds: tuple[Seed, ...] = Field((0,), min_length=1)
+    """Eval seeds (each draws its episodes' init states)."""
+    train_seeds: tuple[Seed, ...] = Field(PAPER_TRAIN_SEEDS, min_length=1)
+    """Training seeds of the learned rows."""
+    tasks: tuple[int, ...] = Field(tuple(range(N_TASKS)), min_length=1)
+    """Tasks evaluated (T0..T9)."""
+
+    @field_validator("eval_seeds", "train_seeds")
+    @classmethod
+    def _distinct(cls, v: tuple[int, ...], info) -> tuple[int, ...]:
+        return distinct_seeds(v, info.field_name)
+
+
+class LiberoConfig(Section):
+    """Everything Table 2 reads: the demonstrations (``envs.libero_demos``), the task-conditioned
+    models (``models.config.LiberoModelConfig``), training and the LIBERO evaluation protocol;
+    ``--set section.field=value`` overrides any field."""
+
+    env: Literal["libero_goal"] = LIBERO_ENV
+    preset: LiberoPreset = "quick"
+    data: LiberoDataConfig = LiberoDataConfig()
+    model: LiberoModelConfig = LiberoModelConfig()
+    train: TrainConfig = TrainConfig()
+    eval: LiberoEvalConfig = LiberoEvalConfig()
+
+    @model_validator(mode="after")
+    def _cross_section(self):
+        if self.model.frame_skip % self.data.render_every:
+            raise ValueError(f"data.render_every={self.data.render_every} must divide "
+                             f"model.frame_skip={self.model.frame_skip}")
+        if self.model.encoder == "vit_small" and self.data.resolution % 14:
+            raise ValueError("model.encoder=vit_small needs data.resolution a multiple of 14")
+        ids = self.eval.tasks + self.data.tasks
+        if max(ids) >= N_TASKS or min(ids) < 0:
+            raise ValueError(f"task ids must be in 0..{N_TASKS - 1}")
+        if self.data.init_split >= 50:
+            raise ValueError("data.init_split must leave init states for the evaluation (< 50)")
+        return self
+
+
+AnyConfig = Config | LiberoConfig
+"""A cell's config: a goal-image env's or LIBERO-Goal's."""
+
+
+def _libero_sections(preset: str) -> dict[str, dict[str, Any]]:
+    """Table 2's presets (the data, model, training and evaluation of LIBERO-Goal)."""
+    if preset == "smoke":  # tests: one task, seconds of training, one short episode
+        return {"data": dict(tasks=(8,), attempts_per_task=2, demos_per_task=2, max_steps=200,
+                             resolution=32, workers=1),
+                "model": dict(latent_dim=8, cnn_width=8, proprio_hidden=8, task_dim=4,
+                              idm_hidden=32, segment=2),
+                "train": dict(max_steps=6, batch_size=8, val_every=6, lr=1e-3,
+                              precision="32-true", warmup_frac=0.1, num_workers=0),
+                "eval": dict(episodes=1, max_steps=20, wait_steps=2, train_seeds=(0,),
+                             tasks=(8,))}
+    if preset == "quick":  # 2 CPU cores, about an hour
+        return {"data": dict(attempts_per_task=10, demos_per_task=8, max_steps=350,
+                             resolution=64, workers=2),
+                "model": dict(latent_dim=64, cnn_width=16),
+                "train": dict(max_steps=1000, batch_size=48, val_every=500, lr=5e-4,
+                              num_workers=0),
+                "eval": dict(episodes=5, max_steps=300, train_seeds=(0,))}
+    if preset == "paper":  # GPUs: ViT-Small, 50 episodes x 600 steps per task, 3 training seeds
+        return {"data": dict(attempts_per_task=100, demos_per_task=50, max_steps=600,
+                             resolution=224, workers=8),
+                "model": dict(encoder="vit_small", latent_dim=384, idm_hidden=512,
+                              proprio_hidden=128, task_dim=32),
+                "train": dict(epochs=20, batch_size=128, lr=5e-4),
+                "eval": dict(episodes=50, max_steps=600, train_seeds=PAPER_TRAIN_SEEDS)}
+    raise ConfigError(f"unknown preset {preset!r} for {LIBERO_ENV} (table2); choose from "
+                      f"{', '.join(LIBERO_PRESETS)}")
 
 
 # --- presets --------------------------------------------------------------------------------------
@@ -227,8 +328,11 @@ def _state_sections(preset: str, env: str) -> dict[str, dict[str, Any]]:
     return out
 
 
-def make_config(preset: str = DEFAULT_PRESET, env: str = "pusht") -> Config:
-    """The resolved config of ``preset`` for ``env`` (a short name or gymnasium id)."""
+def make_config(preset: str = DEFAULT_PRESET, env: str = "pusht") -> AnyConfig:
+    """The resolved config of ``preset`` for ``env`` (a short name or gymnasium id; LIBERO-Goal:
+    a :class:`LiberoConfig`)."""
+    if env in (LIBERO_ENV, TASK_ENVS[LIBERO_ENV]):
+        return parse(LiberoConfig, {"preset": preset, **_libero_sections(preset)})
     try:
         env = env_name(env)
     except ValueError as e:
@@ -239,20 +343,23 @@ def make_config(preset: str = DEFAULT_PRESET, env: str = "pusht") -> Config:
 
 
 # --- overrides ------------------------------------------------------------------------------------
-def _section_class(section: str) -> type[BaseModel]:
-    return Config.model_fields[section].annotation
+def _section_class(section: str, cls: type[BaseModel] = Config) -> type[BaseModel]:
+    return cls.model_fields[section].annotation
 
 
-def field_info(key: str) -> FieldInfo:
-    """The schema field of a ``section.field`` key; a ConfigError names the valid ones."""
+def field_info(key: str, cls: type[BaseModel] = Config) -> FieldInfo:
+    """The schema field of a ``section.field`` key of the config class ``cls``; a ConfigError
+    names the valid ones."""
+    sections = [k for k in cls.model_fields if k not in ("env", "preset")]
     if "." not in key:
         raise ConfigError(f"bad key {key!r}: expected section.field with section in "
-                          f"{', '.join(SECTIONS)}")
+                          f"{', '.join(sections)}")
     section, name = key.split(".", 1)
-    if section not in SECTIONS:
-        raise ConfigError(f"unknown config section {section!r}; choose from "
-                          f"{', '.join(SECTIONS)}")
-    fields = _section_class(section).model_fields
+    if section not in sections:
+        where = f" for {LIBERO_ENV} (table2)" if cls is LiberoConfig else ""
+        raise ConfigError(f"unknown config section {section!r}{where}; choose from "
+                          f"{', '.join(sections)}")
+    fields = _section_class(section, cls).model_fields
     if name not in fields:
         raise ConfigError(f"unknown key {key!r}; valid {section} keys: {', '.join(fields)}")
     return fields[name]
@@ -272,7 +379,7 @@ def _raw(value: str, annotation: Any) -> Any:
     return value.strip()
 
 
-def apply_overrides(cfg: Config, overrides: list[str] | tuple[str, ...]) -> Config:
+def apply_overrides(cfg: AnyConfig, overrides: list[str] | tuple[str, ...]) -> AnyConfig:
     """Apply ``section.field=value`` strings, then validate the whole config once (so their
     order does not matter); unknown keys and bad values raise ConfigError."""
     if not overrides:
@@ -282,17 +389,23 @@ def apply_overrides(cfg: Config, overrides: list[str] | tuple[str, ...]) -> Conf
         if "=" not in item:
             raise ConfigError(f"bad override {item!r}: expected section.field=value")
         key, value = (s.strip() for s in item.split("=", 1))
-        annotation = field_info(key).annotation
+        annotation = field_info(key, type(cfg)).annotation
         section, name = key.split(".", 1)
         d[section][name] = _raw(value, annotation)
-    return parse(Config, d)
+    return parse(type(cfg), d)
 
 
 # --- what one cell needs of its config --------------------------------------------------------------
-def check_cell(cfg: Config, method: str, final: str) -> None:
+def check_cell(cfg: AnyConfig, method: str, final: str) -> None:
     """The ranges that depend on what a cell runs (its method and last stage), checked before any
     work starts; a ConfigError names the fields. A field no stage of the cell reads is never
     checked (a GC-IDM horizon does not stop an RWM run)."""
+    if isinstance(cfg, LiberoConfig):
+        if final not in ("collect", "train", "eval"):
+            raise ConfigError(f"{LIBERO_ENV} has no {final} stage (Table 2 collects, trains "
+                              "and evaluates)")
+        check_logger(cfg.train.logger)
+        return
     d = cfg.data
     fs = cfg.model.frame_skip
     if method in METHODS and final in ("train", "eval", "probe"):
@@ -334,9 +447,10 @@ def to_dict(obj: BaseModel) -> dict[str, Any]:
     return obj.model_dump(mode="json")
 
 
-def from_dict(d: dict[str, Any]) -> Config:
-    """A config from plain values (a file, a worker's arguments), validated."""
-    return parse(Config, d)
+def from_dict(d: dict[str, Any]) -> AnyConfig:
+    """A config from plain values (a file, a worker's arguments), validated (LIBERO-Goal's by
+    its ``env``)."""
+    return parse(LiberoConfig if d.get("env") == LIBERO_ENV else Config, d)
 
 
 def stable_hash(obj: Any, n: int = 10) -> str:

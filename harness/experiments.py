@@ -34,11 +34,21 @@ from pathlib import Path
 from envs import ENVS, env_name
 from envs.dataset import MANIFEST
 from envs.files import read_json, write_json, write_parquet
+from envs.libero_venv import unavailable_reason
 from envs.provenance import provenance_for
-from harness.config import Config, ConfigError, apply_overrides, make_config, to_dict
+from harness.config import (
+    LIBERO_ENV,
+    AnyConfig,
+    Config,
+    ConfigError,
+    LiberoConfig,
+    apply_overrides,
+    make_config,
+    to_dict,
+)
 from harness.runs import dataset_dir, model_dir, suffixed
 from harness.scheduler import Job, cell_jobs, merge, run_jobs
-from models.methods import METHODS, REFERENCES
+from models.methods import LIBERO_METHODS, LIBERO_REFERENCES, METHODS, REFERENCES, learned
 from reports.schema import results_meta
 
 LOSS_SETS: dict[str, tuple[bool, bool, bool]] = {
@@ -52,6 +62,17 @@ LOSS_SETS: dict[str, tuple[bool, bool, bool]] = {
 
 H_VALUES: tuple[int, ...] = (5, 10, 15, 20, 25)
 """The paper's closed-loop intervals h (env steps between two replans)."""
+
+NOT_COMPARABLE = ("scripted demonstrations, reduced evaluation: not comparable to the "
+                  "published numbers")
+"""The label of every Table 2 produced here while the data are scripted (not LIBERO's human
+demonstrations) and the evaluation is reduced."""
+
+
+def libero_unavailable() -> str:
+    """Why Table 2 cannot run here ("" when LIBERO's worker runs)."""
+    why = unavailable_reason()
+    return f"LIBERO is not available: {why}" if why else ""
 
 SCALING_STEPS: tuple[int, ...] = (400, 800, 1600, 3200)
 """Training budgets (``train.max_steps``) of the scaling experiment."""
@@ -122,6 +143,14 @@ class Experiment:
         return sorted({override_key(o) for extra in self.tags.values() for o in extra})
     state_only: bool = False
     """Only on the state track (``model.encoder=mlp``): its datasets are too large to render."""
+    reference_rows: tuple[str, ...] = REFERENCES
+    """Its untrained rows (with ``references``): the floors, and for Table 2 its ceiling."""
+    protocol: dict[str, str] = field(default_factory=dict)
+    """Protocol facts in words, beside the protocol fields of its cells (``meta.json``)."""
+    comparability: str | None = None
+    """Why its rows are not comparable to the published ones, when they are not."""
+    unavailable: Callable[[], str] | None = None
+    """Why it cannot run on this machine ("" when it can), checked before any job starts."""
 
     @property
     def rows_file(self) -> str:
@@ -145,6 +174,13 @@ EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
                envs=("pusht", "reacher"),
                tags={f"steps{n}": (f"train.max_steps={n}",) for n in SCALING_STEPS},
                table="scaling"),
+    Experiment("table2", "Table 2: LIBERO-Goal per-task SR of RWM (delta predictor, proprio "
+               "fusion, task conditioning) and a behaviour-cloning reference, between the "
+               "random and no-op floors and the scripted expert's ceiling",
+               methods=tuple(LIBERO_METHODS), references=True, envs=(LIBERO_ENV,),
+               reference_rows=LIBERO_REFERENCES, table="table2",
+               protocol={"success": "LIBERO's checker of the task's BDDL goal, any step"},
+               comparability=NOT_COMPARABLE, unavailable=libero_unavailable),
     Experiment("scaling_data", "Does data close the gap? RWM and the state oracle trained with "
                "the same step budget on 500, 2,000 and 10,000 episodes (the state track: "
                "render-free data)", methods=("rwm", "oracle"), envs=("pusht", "tworoom"),
@@ -157,8 +193,11 @@ PROTOCOL_FIELDS = {
     "eval": ("eval.goal_offset", "eval.budget", "eval.episodes", "eval.eval_seeds",
              "eval.start_split", "plan.h", "plan.horizon"),
     "probe": ("probe.epochs", "probe.hidden", "probe.lr", "probe.batch_size", "probe.val_frac"),
+    "libero": ("eval.episodes", "eval.max_steps", "eval.wait_steps", "eval.h",
+               "eval.eval_seeds", "eval.tasks", "data.init_split"),
 }
-"""The protocol fields of a results folder's ``meta.json``, by the experiment's last stage."""
+"""The protocol fields of a results folder's ``meta.json``, by the experiment's last stage
+(LIBERO-Goal's own)."""
 
 
 def experiment(name: str) -> Experiment:
@@ -174,7 +213,7 @@ class Cell:
     method: str
     seed: int
     tag: str
-    cfg: Config
+    cfg: AnyConfig
     folder: Path
     """Its final artifact (an eval or a probe folder)."""
 
@@ -195,7 +234,16 @@ class Plan:
     """The results folder."""
 
 
-def _get(cfg: Config, key: str):
+def _env(name: str, spec: Experiment) -> str:
+    """An env's short name: a goal-image env's, or LIBERO-Goal for the experiment made of it."""
+    if spec.envs == (LIBERO_ENV,) or name == LIBERO_ENV:
+        if name != LIBERO_ENV or spec.envs != (LIBERO_ENV,):
+            raise ValueError(f"{spec.name} runs on {', '.join(spec.envs)}, not {name}")
+        return name
+    return env_name(name)
+
+
+def _get(cfg: AnyConfig, key: str):
     section, name = key.split(".", 1)
     return getattr(getattr(cfg, section), name)
 
@@ -208,17 +256,17 @@ def plan(name: str, *, preset: str, runs: Path, envs: list[str] | None = None,
     spec = experiment(name)
     runs, overrides = Path(runs), list(overrides or ())
     try:
-        env_list = [env_name(e) for e in (envs or spec.envs)]
+        env_list = [_env(e, spec) for e in (envs or spec.envs)]
     except ValueError as e:
         raise ConfigError(str(e)) from None
     method_list = list(methods or spec.methods)
     refs = spec.references if references is None else references
-    valid = spec.methods + (REFERENCES if spec.stage == "eval" else ())
+    valid = spec.methods + (spec.reference_rows if spec.stage == "eval" else ())
     for m in method_list:
         if m not in valid:
             raise ConfigError(f"unknown method {m!r} for {name}; choose from {', '.join(valid)}")
-    rows = [m for m in method_list if m in METHODS] + [m for m in method_list if m in REFERENCES]
-    rows += [m for m in REFERENCES if refs and m not in rows]
+    rows = [m for m in method_list if learned(m)] + [m for m in method_list if not learned(m)]
+    rows += [m for m in spec.reference_rows if refs and m not in rows]
     given = {override_key(o) for o in overrides}
     explicit = "eval.train_seeds" in given
     clash = sorted(set(spec.varied_keys) & given)
@@ -239,15 +287,15 @@ def plan(name: str, *, preset: str, runs: Path, envs: list[str] | None = None,
     cells, jobs = [], []
     for (e, tag), cfg in cfgs.items():
         for m in rows:
-            for s in (seeds if m in METHODS else seeds[:1]):
+            for s in (seeds if learned(m) else seeds[:1]):
                 cj = cell_jobs(cfg, m, s, runs, spec.stage)
                 cid = f"{e}-{m}-s{s}" + (f"-{tag}" if tag else "")
                 cells.append(Cell(cid, e, m, s, tag, cfg, cj[-1].folder))
                 jobs += cj
     choices = {}
-    if env_list != [env_name(e) for e in spec.envs]:
+    if env_list != [_env(e, spec) for e in spec.envs]:
         choices["envs"] = env_list
-    if rows != list(spec.methods) + (list(REFERENCES) if spec.references else []):
+    if rows != list(spec.methods) + (list(spec.reference_rows) if spec.references else []):
         choices["methods"] = rows
     if overrides:
         choices["overrides"] = overrides
@@ -258,7 +306,8 @@ def plan(name: str, *, preset: str, runs: Path, envs: list[str] | None = None,
 def _protocol(p: Plan) -> dict:
     """Each protocol field's value, or the list of its values where the cells differ."""
     out = {}
-    for key in PROTOCOL_FIELDS[p.spec.stage]:
+    libero = isinstance(p.cells[0].cfg, LiberoConfig) if p.cells else False
+    for key in PROTOCOL_FIELDS["libero" if libero else p.spec.stage]:
         vals = []
         for c in p.cells:
             v = _get(c.cfg, key)
@@ -269,18 +318,25 @@ def _protocol(p: Plan) -> dict:
     out["train_seeds"] = p.seeds
     if p.spec.stage == "eval":
         out["success"] = "any step within the budget"
-    return out
+    if libero:
+        split = out["data.init_split"]
+        out["init_states"] = (f"LIBERO's init states {split}..49 (the demonstrations start "
+                              "from the others)")
+    return {**out, **p.spec.protocol}
 
 
-def _dataset_facts(folder: Path, goal_offset: int) -> dict:
+def _dataset_facts(folder: Path, cfg: AnyConfig) -> dict:
     """What the report shows about a dataset: its size, policy and provenance block, the
-    latter for the evaluation's ``goal_offset`` (object motion and already-solved starts)."""
+    latter for the evaluation's ``goal_offset`` (object motion and already-solved starts);
+    LIBERO-Goal's: the scripted demonstrations' success per task."""
     m = read_json(folder / MANIFEST, {}) or {}
     keep = ("env", "policy", "episodes", "episode_steps", "env_steps", "resolution",
             "render_every", "env_kwargs", "collect_wall_s", "content_hash")
     out = {k: m[k] for k in keep if k in m}
-    if "provenance" in m:
-        out["provenance"] = provenance_for(folder, goal_offset, m)
+    if isinstance(cfg, LiberoConfig):
+        out.update({k: m[k] for k in ("provenance", "demo_success") if k in m})
+    elif "provenance" in m:
+        out["provenance"] = provenance_for(folder, cfg.eval.goal_offset, m)
     return out
 
 
@@ -298,6 +354,9 @@ def run(p: Plan, runs: Path, workers: int = 2, cluster=None) -> Path:
     into the results folder and write its ``meta.json``; return the folder."""
     import pandas as pd
 
+    why = p.spec.unavailable() if p.spec.unavailable else ""
+    if why:
+        raise ConfigError(why)
     t0 = time.perf_counter()
     title = f"{p.spec.name} ({p.preset})"
     ex = None
@@ -315,8 +374,8 @@ def run(p: Plan, runs: Path, workers: int = 2, cluster=None) -> Path:
                  "artifact": str(c.folder.relative_to(runs)), "strip": None,
                  "dataset": str(data.relative_to(runs)), "config": to_dict(c.cfg)}
         if entry["dataset"] not in datasets:
-            datasets[entry["dataset"]] = _dataset_facts(data, c.cfg.eval.goal_offset)
-        if c.method in METHODS:  # the trained model's validation metrics (scaling curves)
+            datasets[entry["dataset"]] = _dataset_facts(data, c.cfg)
+        if learned(c.method):  # the trained model's validation metrics (scaling curves)
             entry["model"] = _model_facts(model_dir(c.cfg, c.method, c.seed, runs), runs)
         rows = c.folder / p.spec.rows_file
         if rows.exists():
@@ -344,6 +403,8 @@ def run(p: Plan, runs: Path, workers: int = 2, cluster=None) -> Path:
         stage=p.spec.stage, rows=p.spec.rows_file, envs=p.envs, methods=p.methods,
         seeds=p.seeds, tags={t: list(o) for t, o in p.spec.tags.items()},
         overrides=p.overrides, protocol=_protocol(p), cells=cells, datasets=datasets,
+        comparability=p.spec.comparability,
+        demo_success=[f for d in datasets.values() for f in d.get("demo_success", [])],
         failures=failures, wall_s=round(time.perf_counter() - t0, 1),
         created=time.strftime("%Y-%m-%dT%H:%M:%S")))
     return p.out

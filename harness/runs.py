@@ -33,8 +33,9 @@ from collections.abc import Callable
 from pathlib import Path
 
 from envs import POLICY_FIELDS
-from harness.config import Config, stable_hash, to_dict
-from models.methods import METHODS, REFERENCES, model_fields
+from envs.libero_scripted import SCRIPT_VERSION
+from harness.config import AnyConfig, Config, LiberoConfig, stable_hash, to_dict
+from models.methods import LIBERO_METHODS, METHODS, REFERENCES, model_fields
 from models.methods import method as spec_of
 from probes.features import FEATURES_VERSION
 
@@ -87,9 +88,14 @@ def writable_folder(path: Path, what: str = "folder", option: str = "--runs") ->
 
 
 # --- keys: exactly what each artifact depends on --------------------------------------------------
-def data_key(cfg: Config) -> dict:
+def data_key(cfg: AnyConfig) -> dict:
     """What determines a dataset: the data fields, less the worker count (the data are identical)
-    and the policy parameters that its policy does not read."""
+    and the policy parameters that its policy does not read (LIBERO-Goal: and the scripted
+    policy's version)."""
+    if isinstance(cfg, LiberoConfig):
+        d = to_dict(cfg.data)
+        d.pop("workers")
+        return {"env": cfg.env, "data": d, "schema": 1, "script": SCRIPT_VERSION}
     d = to_dict(cfg.data)
     d.pop("workers")
     if d.get("render", True):  # datasets with frames keep the keys they had before the option
@@ -101,9 +107,13 @@ def data_key(cfg: Config) -> dict:
     return {"env": cfg.env, "data": d, "schema": 1}
 
 
-def model_key(cfg: Config, method: str, seed: int) -> dict:
+def model_key(cfg: AnyConfig, method: str, seed: int) -> dict:
     """The data key, the ``model`` fields the method reads, its own section, the ``train``
     fields that change the weights, the seed, and the key of the model it trains on."""
+    if isinstance(cfg, LiberoConfig):  # "trainer": trained by models.train since it has one
+        train = {k: v for k, v in to_dict(cfg.train).items() if k not in TRAIN_RUNTIME}
+        return {"data": data_key(cfg), "method": method, "model": to_dict(cfg.model),
+                "train": {**train, "seed": seed}, "trainer": 2}
     spec = spec_of(method)
     model = model_fields(method, to_dict(cfg.model))
     train = {k: v for k, v in to_dict(cfg.train).items() if k not in TRAIN_RUNTIME}
@@ -116,9 +126,14 @@ def model_key(cfg: Config, method: str, seed: int) -> dict:
     return key
 
 
-def eval_key(cfg: Config, method: str, seed: int) -> dict:
+def eval_key(cfg: AnyConfig, method: str, seed: int) -> dict:
     """The model's key (a reference row: the data key and frame skip), the ``plan`` fields the
-    method reads and the protocol fields."""
+    method reads and the protocol fields (LIBERO-Goal: and the init states it draws from)."""
+    if isinstance(cfg, LiberoConfig):
+        ev = {k: v for k, v in to_dict(cfg.eval).items() if k != "train_seeds"}
+        model = model_key(cfg, method, seed) if method in LIBERO_METHODS else \
+            {"data": data_key(cfg), "method": method, "frame_skip": cfg.model.frame_skip}
+        return {"model": model, "eval": ev, "init_split": cfg.data.init_split}
     if method in REFERENCES:
         model = {"data": data_key(cfg), "method": method, "frame_skip": cfg.model.frame_skip}
         fields: tuple[str, ...] = ()
@@ -137,19 +152,19 @@ def probe_key(cfg: Config, method: str, seed: int) -> dict:
 
 
 # --- folders ----------------------------------------------------------------------------------------
-def dataset_dir(cfg: Config, runs: Path) -> Path:
+def dataset_dir(cfg: AnyConfig, runs: Path) -> Path:
     return Path(runs) / "datasets" / f"{cfg.env}-{stable_hash(data_key(cfg))}"
 
 
-def _cell(kind: str, cfg: Config, method: str, seed: int, runs: Path, key: dict) -> Path:
+def _cell(kind: str, cfg: AnyConfig, method: str, seed: int, runs: Path, key: dict) -> Path:
     return Path(runs) / kind / f"{cfg.env}-{method}-s{seed}-{stable_hash(key)}"
 
 
-def model_dir(cfg: Config, method: str, seed: int, runs: Path) -> Path:
+def model_dir(cfg: AnyConfig, method: str, seed: int, runs: Path) -> Path:
     return _cell("models", cfg, method, seed, runs, model_key(cfg, method, seed))
 
 
-def eval_dir(cfg: Config, method: str, seed: int, runs: Path) -> Path:
+def eval_dir(cfg: AnyConfig, method: str, seed: int, runs: Path) -> Path:
     return _cell("evals", cfg, method, seed, runs, eval_key(cfg, method, seed))
 
 

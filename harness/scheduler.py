@@ -33,23 +33,23 @@ from dataclasses import dataclass
 from multiprocessing import connection, get_context
 from pathlib import Path
 
-from envs import ENVS
 from envs.config import ConfigError
 from envs.dataset import DatasetError, TrajectoryDataset
 from envs.files import ArtifactError, DiskFull, disk_full, is_disk_full
 from envs.procs import stop_processes, stop_with_parent, task, tree_rss, worker_init
-from harness.config import Config, check_cell, from_dict, to_dict
+from harness.config import AnyConfig, Config, LiberoConfig, check_cell, from_dict, to_dict
 from harness.logs import quiet_libraries
 from harness.progress import Bar, console
 from harness.runs import dataset_dir, eval_dir, model_dir, probe_dir
-from harness.stages import is_done, run_stage
-from models.methods import METHODS
+from harness.stages import env_id, is_done, run_stage
+from models.methods import learned
+from models.methods import method as spec_of
 
 
 @dataclass(frozen=True)
 class Job:
     kind: str  # collect | train | eval | probe
-    cfg: Config
+    cfg: AnyConfig
     folder: Path
     """The artifact it builds (its identity)."""
     method: str = ""
@@ -75,6 +75,12 @@ STEP_S = {  # seconds per env step of collection, per process (harness bench col
 def estimated_s(job: Job) -> float:
     """A rough estimate of a job's seconds on one core, from its config (for ordering only)."""
     c = job.cfg
+    if isinstance(c, LiberoConfig):  # LIBERO's simulator: about 30 env steps/s with images
+        if job.kind == "collect":
+            return len(c.data.tasks) * c.data.attempts_per_task * c.data.max_steps / 30
+        if job.kind == "eval":
+            return len(c.eval.tasks) * c.eval.episodes * c.eval.max_steps / 30
+        return (c.train.max_steps or 100 * c.train.epochs) * 0.4
     step = STEP_S.get((c.env, c.data.render), 1 / 1000)
     if job.kind == "collect":
         rendered = 1 / c.data.render_every if c.data.render else 0.0
@@ -109,21 +115,21 @@ def chain_first(jobs: list[Job]) -> list[Job]:
     return sorted(jobs, key=lambda j: -chain(j))
 
 
-def cell_jobs(cfg: Config, method: str, seed: int, runs: Path, final: str) -> list[Job]:
+def cell_jobs(cfg: AnyConfig, method: str, seed: int, runs: Path, final: str) -> list[Job]:
     """The jobs that build one cell's ``final`` artifact (collect, train, eval or probe) and its
     inputs, in dependency order. A reference row (random, noop) needs only the dataset."""
     check_cell(cfg, method, final)
     data = Job("collect", cfg, dataset_dir(cfg, runs))
     if final == "collect":
         return [data]
-    if method not in METHODS:  # a reference row: evaluated, never trained
+    if not learned(method):  # a reference row: evaluated, never trained
         if final != "eval":
             raise ValueError(f"{method} has no {final} stage (it is not trained)")
         return [data, Job("eval", cfg, eval_dir(cfg, method, seed, runs), method, seed,
                           (data.folder,))]
     jobs = [data]
     deps = [data.folder]
-    trains_on = METHODS[method].trains_on
+    trains_on = spec_of(method).trains_on
     if trains_on:
         jobs += cell_jobs(cfg, trains_on, seed, runs, "train")[1:]
         deps.append(jobs[-1].folder)
@@ -361,7 +367,7 @@ def preflight(jobs: list[Job], devices: bool = True) -> None:
         try:
             if kind == "collect" and is_done("collect", folder):
                 env = next(j.cfg.env for j in jobs if j.folder == folder)
-                TrajectoryDataset(folder, env_id=ENVS[env], verify=True)
+                TrajectoryDataset(folder, env_id=env_id(env), verify=True)
             elif kind == "train" and is_done("train", folder):
                 read_checkpoint(folder / "model.ckpt")
         except DatasetError as e:

@@ -17,9 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-from envs import ENVS
+from envs import ENVS, TASK_ENVS
 from envs.files import read_json, remove_temporaries, write_json, write_parquet
-from harness.config import Config, stable_hash
+from harness.config import AnyConfig, Config, LiberoConfig, stable_hash
 from harness.progress import Bar
 from harness.runs import (
     artifact_lock,
@@ -32,7 +32,7 @@ from harness.runs import (
     probe_key,
     provenance,
 )
-from models.methods import METHODS, load
+from models.methods import LIBERO_METHODS, METHODS, load
 from models.methods import method as spec_of
 
 STAGES = ("collect", "train", "eval", "probe")
@@ -54,7 +54,12 @@ def is_done(kind: str, folder: Path) -> bool:
     return done
 
 
-def open_dataset(cfg: Config, runs: Path, verify: bool = True):
+def env_id(env: str) -> str:
+    """The gymnasium id of a goal-image env or of LIBERO-Goal."""
+    return ENVS.get(env) or TASK_ENVS[env]
+
+
+def open_dataset(cfg: AnyConfig, runs: Path, verify: bool = True):
     """The collected dataset of ``cfg`` (memory-mapped); MissingInput if it is not collected."""
     from envs.dataset import TrajectoryDataset
 
@@ -62,10 +67,10 @@ def open_dataset(cfg: Config, runs: Path, verify: bool = True):
     if not is_done("collect", path):
         raise MissingInput(f"no dataset for {cfg.env} at {path}; collect it first "
                            f"(harness collect --env {cfg.env})")
-    return TrajectoryDataset(path, env_id=ENVS[cfg.env], verify=verify)
+    return TrajectoryDataset(path, env_id=env_id(cfg.env), verify=verify)
 
 
-def finished_model(cfg: Config, method: str, seed: int, runs: Path) -> Path:
+def finished_model(cfg: AnyConfig, method: str, seed: int, runs: Path) -> Path:
     """The run folder of a trained model; MissingInput if it has not finished training."""
     path = model_dir(cfg, method, seed, runs)
     if not is_done("train", path):
@@ -75,9 +80,11 @@ def finished_model(cfg: Config, method: str, seed: int, runs: Path) -> Path:
 
 
 # --- the stages --------------------------------------------------------------------------------
-def collect(cfg: Config, runs: Path) -> Path:
-    """Collect the dataset of ``cfg`` unless a complete one exists; return its folder."""
+def collect(cfg: AnyConfig, runs: Path) -> Path:
+    """Collect the dataset of ``cfg`` unless a complete one exists; return its folder
+    (LIBERO-Goal: the scripted demonstrations, a shard per task)."""
     from envs.collect import collect as collect_dataset
+    from envs.libero_demos import collect_demos
 
     out = dataset_dir(cfg, runs)
     if is_done("collect", out):
@@ -85,13 +92,18 @@ def collect(cfg: Config, runs: Path) -> Path:
     with artifact_lock(out):
         if not is_done("collect", out):
             d = cfg.data
+            if isinstance(cfg, LiberoConfig):
+                with Bar("collect libero_goal (scripted)", len(d.tasks)) as bar:
+                    collect_demos(d, out, progress=lambda done, total: bar.update(
+                        done, total, info="tasks"))
+                return out
             with Bar(f"collect {cfg.env}", -(-d.episodes // d.episodes_per_shard)) as bar:
                 collect_dataset(cfg.env, d, out, progress=lambda done, total: bar.update(
                     done, total, info="shards"))
     return out
 
 
-def train(cfg: Config, method: str, seed: int, runs: Path) -> Path:
+def train(cfg: AnyConfig, method: str, seed: int, runs: Path) -> Path:
     """Train ``method`` (seed ``seed``) on the dataset of ``cfg`` unless a finished run exists;
     return the run folder. A method that trains on another model (GC-IDM on LeWM) needs that
     model finished."""
@@ -111,7 +123,7 @@ def train(cfg: Config, method: str, seed: int, runs: Path) -> Path:
     return out
 
 
-def evaluate(cfg: Config, method: str, seed: int, runs: Path) -> Path:
+def evaluate(cfg: AnyConfig, method: str, seed: int, runs: Path) -> Path:
     """Evaluate one (env, method, training seed) cell over all eval seeds; return the folder
     holding ``episodes.parquet``. Each eval seed is written as it finishes (resumable)."""
     import pandas as pd
@@ -130,6 +142,8 @@ def evaluate(cfg: Config, method: str, seed: int, runs: Path) -> Path:
     out = eval_dir(cfg, method, seed, runs)
     if is_done("eval", out):
         return out
+    if isinstance(cfg, LiberoConfig):
+        return _evaluate_libero(cfg, method, seed, runs, out)
     ds = open_dataset(cfg, runs)
     if method in METHODS:
         run = finished_model(cfg, method, seed, runs)
@@ -212,6 +226,21 @@ def evaluate(cfg: Config, method: str, seed: int, runs: Path) -> Path:
     return out
 
 
+def _evaluate_libero(cfg: LiberoConfig, method: str, seed: int, runs: Path, out: Path) -> Path:
+    """A Table 2 cell: every task's episodes under LIBERO's checker (``harness.libero``)."""
+    from harness import libero  # torch and the LIBERO client, only where Table 2 runs
+
+    open_dataset(cfg, runs)  # its demonstrations exist (the init split depends on them)
+    run = finished_model(cfg, method, seed, runs) if method in LIBERO_METHODS else None
+    with artifact_lock(out):
+        if is_done("eval", out):
+            return out
+        out.mkdir(parents=True, exist_ok=True)
+        remove_temporaries(out)
+        libero.evaluate(cfg, method, seed, out, run)
+    return out
+
+
 def probe(cfg: Config, method: str, seed: int, runs: Path) -> Path:
     """Probe the frozen encoder of a trained model on its dataset; return the folder holding
     ``probes.parquet`` and ``decode.png``."""
@@ -244,7 +273,7 @@ def probe(cfg: Config, method: str, seed: int, runs: Path) -> Path:
     return out
 
 
-def run_stage(kind: str, cfg: Config, method: str, seed: int, runs: Path) -> Path:
+def run_stage(kind: str, cfg: AnyConfig, method: str, seed: int, runs: Path) -> Path:
     """Run one stage by name (the scheduler's entry point)."""
     if kind == "collect":
         return collect(cfg, runs)

@@ -218,3 +218,35 @@ def check_logger(name: str) -> None:
     if mods and not any(importlib.util.find_spec(m) for m in mods):
         raise ConfigError(f"train.logger={name} needs the {mods[0]} package: pip install -e "
                           f"'.[{name}]' (or choose train.logger=csv)")
+
+
+class LiberoModelConfig(Section):
+    """The LIBERO-Goal models: fused encoder, task conditioning, IDM and delta predictor."""
+
+    encoder: Literal["cnn", "vit_small"] = "cnn"
+    """Visual encoder: ``cnn`` (the 4-layer GroupNorm CNN) or ``vit_small`` (ViT-Small/14, 384-d,
+    12 blocks, 6 heads: the paper's LIBERO encoder; resolution a multiple of 14)."""
+    latent_dim: int = Field(64, ge=2)
+    """Dimension of the fused latent z."""
+    cnn_width: int = Field(16, ge=4)
+    """Channels of the CNN's first layer."""
+    proprio_hidden: int = Field(64, ge=1)
+    """Width of the proprioception MLP before the fusion."""
+    task_dim: int = Field(16, ge=1)
+    """Task embedding size (a one-hot task id times a learned matrix)."""
+    n_tasks: int = Field(10, ge=1)
+    """Number of task ids."""
+    frame_skip: int = Field(5, ge=1)
+    """Env steps per model step (an action block is frame_skip actions)."""
+    history: int = Field(2, ge=1)
+    """Latents the IDM and the BC head see (z_{t-k+1..t})."""
+    segment: int = Field(4, ge=2)
+    """Segment length L in model steps (RWM's constructed path and the delta rollout)."""
+    idm_hidden: int = Field(256, ge=1)
+    """Hidden width of the IDM, the BC head and the delta predictor."""
+    lambda_enc: float = Field(1.0, ge=0)
+    """Weight of L_enc."""
+    lambda_consist: float = Field(1.0, ge=0)
+    """Weight of L_consist."""
+    lambda_delta: float = Field(1.0, ge=0)
+    """Weight of the delta predictor's loss."""

@@ -113,6 +113,12 @@ def _identity(batch):
 
 
 class SegmentDataModule(L.LightningDataModule):
+    """The seeded sample-level split of a dataset's segments, its loaders (resumable, shardable
+    across data-parallel processes) and the action statistics of its training split."""
+
+    set_class: type[SegmentSet] = SegmentSet
+    """The dataset class of its splits (a subclass adds fields to each batch)."""
+
     def __init__(self, ds: TrajectoryDataset, *, frame_skip: int, segment: int, history: int,
                  batch_size: int, val_frac: float = 0.1, seed: int = 0, num_workers: int = 0,
                  heldout_frac: float = 0.0, rank: int = 0, world: int = 1, frames: bool = True,
@@ -144,8 +150,8 @@ class SegmentDataModule(L.LightningDataModule):
         # fitted on the training split's rows only
         train_rows = np.unique(self.view.frame_rows(self.train_anchors)[:, history - 1:].ravel())
         self.mean, self.std = action_stats(ds, train_rows)
-        self.train_set = SegmentSet(self.view, self.train_anchors, self.mean, self.std, frames)
-        self.val_set = SegmentSet(self.view, self.val_anchors, self.mean, self.std, frames)
+        self.train_set = self.set_class(self.view, self.train_anchors, self.mean, self.std, frames)
+        self.val_set = self.set_class(self.view, self.val_anchors, self.mean, self.std, frames)
         self.val_subset = self._val_part(val_batches, 1)
         """What validation during training reads: ``val_batches`` batches of the split drawn
         once (seeded), or the whole split."""
@@ -162,8 +168,8 @@ class SegmentDataModule(L.LightningDataModule):
             return self.val_set
         pick = np.random.default_rng([self.seed, stream]).choice(len(self.val_anchors), n,
                                                                  replace=False)
-        return SegmentSet(self.view, self.val_anchors[np.sort(pick)], self.mean, self.std,
-                          self.frames)
+        return self.set_class(self.view, self.val_anchors[np.sort(pick)], self.mean, self.std,
+                              self.frames)
 
     @property
     def train_batches(self) -> int:

@@ -25,62 +25,22 @@ replan.
 
 from __future__ import annotations
 
-import json
-import os
-import sys
-import time
-from pathlib import Path
-from typing import Literal
-
 import lightning as L
 import numpy as np
 import torch
-from pydantic import Field
 from torch import nn
 
-from envs.config import Section, parse
-from envs.files import read_json, write_json
+from envs.config import parse
 from envs.libero_demos import episode_tasks
-from models.config import TrainConfig
+from models.config import LiberoModelConfig, TrainConfig
+from models.data import SegmentDataModule, SegmentSet
 from models.encoders import CNNEncoder, LatentNorm, ViTEncoder
 from models.lit import adamw_warmup_cosine
-from models.methods import LIBERO_METHODS  # noqa: E402
+from models.methods import LIBERO_METHODS
 from models.rwm import idm_windows, rwm_losses
 
 METHODS = tuple(LIBERO_METHODS)
 """The learned rows of Table 2 (registered in ``models.methods``)."""
-
-
-class LiberoModelConfig(Section):
-    """The LIBERO-Goal models: fused encoder, task conditioning, IDM and delta predictor."""
-
-    encoder: Literal["cnn", "vit_small"] = "cnn"
-    """Visual encoder: ``cnn`` (the 4-layer GroupNorm CNN) or ``vit_small`` (ViT-Small/14, 384-d,
-    12 blocks, 6 heads: the paper's LIBERO encoder; resolution a multiple of 14)."""
-    latent_dim: int = Field(64, ge=2)
-    """Dimension of the fused latent z."""
-    cnn_width: int = Field(16, ge=4)
-    """Channels of the CNN's first layer."""
-    proprio_hidden: int = Field(64, ge=1)
-    """Width of the proprioception MLP before the fusion."""
-    task_dim: int = Field(16, ge=1)
-    """Task embedding size (a one-hot task id times a learned matrix)."""
-    n_tasks: int = Field(10, ge=1)
-    """Number of task ids."""
-    frame_skip: int = Field(5, ge=1)
-    """Env steps per model step (an action block is frame_skip actions)."""
-    history: int = Field(2, ge=1)
-    """Latents the IDM and the BC head see (z_{t-k+1..t})."""
-    segment: int = Field(4, ge=2)
-    """Segment length L in model steps (RWM's constructed path and the delta rollout)."""
-    idm_hidden: int = Field(256, ge=1)
-    """Hidden width of the IDM, the BC head and the delta predictor."""
-    lambda_enc: float = Field(1.0, ge=0)
-    """Weight of L_enc."""
-    lambda_consist: float = Field(1.0, ge=0)
-    """Weight of L_consist."""
-    lambda_delta: float = Field(1.0, ge=0)
-    """Weight of the delta predictor's loss."""
 
 
 # --- modules ------------------------------------------------------------------------------------
@@ -128,6 +88,8 @@ class LiberoBase(L.LightningModule):
 
     def __init__(self, model: dict, train: dict, *, resolution: int, action_dim: int,
                  proprio_dim: int, total_steps: int):
+        # the arguments are those ``models.train`` passes every method (its config sections as
+        # plain dicts), so a checkpoint rebuilds the module alone
         super().__init__()
         self.save_hyperparameters()
         self.cfg = parse(LiberoModelConfig, model, "model")
@@ -144,6 +106,17 @@ class LiberoBase(L.LightningModule):
     def set_stats(self, stats: dict) -> None:
         for k, v in stats.items():
             getattr(self, k).copy_(torch.as_tensor(v))
+
+    def set_action_stats(self, mean, std) -> None:
+        self.set_stats({"action_mean": mean, "action_std": std})
+
+    @classmethod
+    def for_training(cls, kwargs: dict, trains_on=None, dm=None):
+        """The module ``models.train`` trains: its proprioception size and statistics from the
+        demonstrations of ``dm`` (a :class:`LiberoDataModule`)."""
+        module = cls(**kwargs, proprio_dim=dm.ds.proprio.shape[1])
+        module.set_stats(dm.proprio_stats())
+        return module
 
     def encode(self, frames: torch.Tensor, proprio_raw: torch.Tensor) -> torch.Tensor:
         """Raw proprio (standardised here) and uint8 frames -> z."""
@@ -257,160 +230,33 @@ MODULES = {"rwm_libero": RWMLiberoModule, "bc_libero": BCModule}
 
 
 # --- data ---------------------------------------------------------------------------------------
-class LiberoSegments(torch.utils.data.Dataset):
-    """Segments of the frame-skip view with their proprio, standardised action blocks and task."""
+class LiberoSegments(SegmentSet):
+    """A :class:`models.data.SegmentSet` whose batches also hold each frame's proprioception and
+    the episode's task id."""
 
-    def __init__(self, view, anchors: np.ndarray, tasks: np.ndarray, mean: np.ndarray,
-                 std: np.ndarray):
-        self.view, self.anchors, self.tasks = view, anchors, tasks
-        self.mean, self.std = np.tile(mean, view.fs), np.tile(std, view.fs)
+    def __init__(self, view, anchors, mean, std, frames: bool = True):
+        super().__init__(view, anchors, mean, std, frames)
+        self.tasks = episode_tasks(view.ds)  # the task of every row
 
-    def __len__(self):
-        return len(self.anchors)
-
-    def __getitems__(self, idx):
+    def batch(self, idx) -> dict[str, torch.Tensor]:
+        out = super().batch(idx)
         a = self.anchors[np.asarray(idx)]
-        rows = self.view.frame_rows(a)  # (B, F)
-        ds = self.view.ds
-        acts = (self.view.action_blocks(a) - self.mean) / self.std
-        return {"frames": torch.from_numpy(ds.pixels(rows)),
-                "proprio": torch.from_numpy(ds.proprio[rows]),
-                "actions": torch.from_numpy(acts.astype(np.float32)),
-                "task": torch.from_numpy(self.tasks[a])}
-
-    def __getitem__(self, i):
-        return {k: v[0] for k, v in self.__getitems__([i]).items()}
-
-
-def _identity(b):
-    return b
-
-
-class LiberoDataModule(L.LightningDataModule):
-    """A sample-level split (``val_frac``) of the demonstrations' segments, seeded."""
-
-    def __init__(self, ds, cfg: LiberoModelConfig, batch_size: int, val_frac: float, seed: int):
-        super().__init__()
-        from envs.dataset import SegmentView
-
-        self.ds, self.bs, self.seed = ds, batch_size, seed
-        self.view = SegmentView(ds, cfg.frame_skip, cfg.segment, cfg.history)
-        if len(self.view) < 4:
-            raise ValueError(f"{ds.root}: only {len(self.view)} segments of {cfg.segment} model "
-                             "steps; collect more or longer demonstrations")
-        rng = np.random.default_rng(seed)
-        anchors = rng.permutation(self.view.anchors)
-        n_val = max(1, int(round(len(anchors) * val_frac)))
-        self.val_anchors, self.train_anchors = np.sort(anchors[:n_val]), np.sort(anchors[n_val:])
-        rows = self.train_anchors
-        rows = rows[~ds.last[rows]]
-        self.stats = {"action_mean": ds.action[rows].mean(0), "action_std":
-                      ds.action[rows].std(0) + 1e-6, "proprio_mean": ds.proprio[rows].mean(0),
-                      "proprio_std": ds.proprio[rows].std(0) + 1e-6}
-        tasks = episode_tasks(ds)
-        m, s = self.stats["action_mean"], self.stats["action_std"]
-        self.train_set = LiberoSegments(self.view, self.train_anchors, tasks, m, s)
-        self.val_set = LiberoSegments(self.view, self.val_anchors, tasks, m, s)
-
-    def _loader(self, ds, shuffle: bool):
-        n, bs = len(ds), min(self.bs, len(ds))
-        g = torch.Generator().manual_seed(self.seed)
-        sampler = torch.utils.data.BatchSampler(
-            torch.utils.data.RandomSampler(range(n), generator=g) if shuffle else range(n), bs,
-            drop_last=shuffle)
-        return torch.utils.data.DataLoader(ds, batch_sampler=sampler, collate_fn=_identity)
-
-    def train_dataloader(self):
-        return self._loader(self.train_set, True)
-
-    def val_dataloader(self):
-        return self._loader(self.val_set, False)
-
-
-# --- training and loading -----------------------------------------------------------------------
-def _progress_lines(label: str, total: int, every: int = 10):
-    """A Lightning callback printing one line per ``every`` % of the steps (logs, pipes: where
-    Lightning's bar would be one long line)."""
-    class Lines(L.Callback):
-        def __init__(self):
-            self.t0, self.next = time.perf_counter(), 1
-
-        def on_train_batch_end(self, trainer, *args):
-            step = trainer.global_step
-            if step * 100 >= self.next * every * total or step == total:
-                dt = time.perf_counter() - self.t0
-                eta = dt / max(step, 1) * (total - step)
-                print(f"{label}: {step}/{total} steps ({dt:.0f}s, ETA {eta:.0f}s)",
-                      file=sys.stderr, flush=True)
-                self.next = step * 100 // (every * total) + 1
-
-    return Lines()
-
-
-def train(method: str, ds, out: Path, *, model: LiberoModelConfig, train: TrainConfig,
-          seed: int) -> Path:
-    """Train ``method`` on the demonstrations ``ds`` into ``out`` (config.json, model.pt,
-    summary.json, status.json); a finished run is returned as it is."""
-    out = Path(out)
-    if (read_json(out / "status.json", {}) or {}).get("state") == "done" and \
-            (out / "model.pt").exists():
+        out["proprio"] = torch.from_numpy(self.view.ds.proprio[out["rows"].numpy()])
+        out["task"] = torch.from_numpy(self.tasks[a])
         return out
-    out.mkdir(parents=True, exist_ok=True)
-    if train.threads > 0:
-        torch.set_num_threads(train.threads)
-    L.seed_everything(seed, workers=True, verbose=False)
-    dm = LiberoDataModule(ds, model, train.batch_size, train.val_frac, seed)
-    total = train.epochs * (len(dm.train_set) // min(train.batch_size, len(dm.train_set))) \
-        if train.epochs > 0 else train.max_steps
-    kwargs = dict(model=model.model_dump(mode="json"), train=train.model_dump(mode="json"),
-                  resolution=ds.resolution, action_dim=ds.action_dim,
-                  proprio_dim=ds.proprio.shape[1], total_steps=total)
-    write_json(out / "config.json", {"method": method, "seed": seed, **kwargs,
-                                     "dataset": str(ds.root), "dataset_hash": ds.content_hash})
-    write_json(out / "status.json", {"state": "running"})
-    module = MODULES[method](**kwargs)
-    module.set_stats(dm.stats)
-    tty = sys.stderr.isatty()
-    trainer = L.Trainer(max_steps=total, max_epochs=-1, precision=train.precision,
-                        gradient_clip_val=train.grad_clip, accelerator="auto", devices=1,
-                        callbacks=[] if tty else [_progress_lines(f"train {method}", total)],
-                        logger=False, enable_checkpointing=False, enable_progress_bar=tty,
-                        enable_model_summary=False, num_sanity_val_steps=0,
-                        val_check_interval=max(1, min(train.val_every, total)),
-                        check_val_every_n_epoch=None, default_root_dir=out)
-    t0 = time.perf_counter()
-    try:
-        trainer.fit(module, datamodule=dm)
-    except FloatingPointError as e:
-        write_json(out / "status.json", {"state": "failed", "error": str(e)})
-        raise
-    if trainer.interrupted or trainer.global_step < total:  # Ctrl-C: nothing is marked done
-        raise KeyboardInterrupt
-    wall = time.perf_counter() - t0
-    trainer.validate(module, datamodule=dm, verbose=False)
-    metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if k.startswith("val/")}
-    tmp = out / f"model.pt.tmp{os.getpid()}"
-    torch.save(module.state_dict(), tmp)
-    os.replace(tmp, out / "model.pt")  # atomic: a reader sees the whole file or none
-    device = trainer.strategy.root_device
-    write_json(out / "summary.json", {"method": method, "seed": seed, "steps": total,
-                                      "wall_s": round(wall, 1), "device": str(device),
-                                      "train_samples": len(dm.train_set),
-                                      "val_samples": len(dm.val_set), **metrics})
-    write_json(out / "status.json", {"state": "done", "wall_s": wall})
-    return out
 
 
-def load(run_dir: str | Path, device: str | torch.device = "cpu") -> LiberoBase:
-    """The trained module of a finished run folder, in eval mode."""
-    run_dir = Path(run_dir)
-    info = json.loads((run_dir / "config.json").read_text())
-    kwargs = {k: info[k] for k in ("model", "train", "resolution", "action_dim", "proprio_dim",
-                                   "total_steps")}
-    module = MODULES[info["method"]](**kwargs)
-    module.load_state_dict(torch.load(run_dir / "model.pt", map_location="cpu",
-                                      weights_only=True))
-    return module.to(device).eval()
+class LiberoDataModule(SegmentDataModule):
+    """The demonstrations' segments, split, loaded and resumed as every method's
+    (``models.data.SegmentDataModule``), with proprioception and task ids in each batch."""
+
+    set_class = LiberoSegments
+
+    def proprio_stats(self) -> dict[str, np.ndarray]:
+        """Mean and std of the proprioception on the training split's rows."""
+        rows = self.train_anchors[~self.ds.last[self.train_anchors]]
+        p = self.ds.proprio[rows]
+        return {"proprio_mean": p.mean(0), "proprio_std": p.std(0) + 1e-6}
 
 
 class LiberoPolicy:

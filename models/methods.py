@@ -35,6 +35,9 @@ class Method:
     trains_on: str = ""
     """A method whose trained model (same data, seed and shared sections) this one is trained
     on, e.g. GC-IDM on the frozen LeWM."""
+    data: str = "models.data:SegmentDataModule"
+    """``package.module:Class`` of the LightningDataModule it trains on (the constructor of
+    ``models.data.SegmentDataModule``)."""
 
 
 ENCODER_FIELDS = ("encoder", "latent_dim", "cnn_width", "mlp_hidden", "mlp_layers",
@@ -58,12 +61,19 @@ METHODS: dict[str, Method] = {m.name: m for m in (
 )}
 """Learned methods by name (the order of Table 1's columns of work)."""
 
-LIBERO_METHODS: dict[str, str] = {
-    "rwm_libero": "models.libero:RWMLiberoModule",
-    "bc_libero": "models.libero:BCModule",
-}
-"""Table 2's learned rows on LIBERO-Goal (``harness.table2``): RWM with the delta predictor and
-the behaviour-cloning reference. Task-conditioned, not goal-image methods, so not in METHODS."""
+LIBERO_METHODS: dict[str, Method] = {m.name: m for m in (
+    Method("rwm_libero", "models.libero:RWMLiberoModule", "models.libero:LiberoPolicy", "model",
+           data="models.libero:LiberoDataModule"),
+    Method("bc_libero", "models.libero:BCModule", "models.libero:LiberoPolicy", "model",
+           data="models.libero:LiberoDataModule"),
+)}
+"""Table 2's learned rows on LIBERO-Goal: RWM with the delta predictor and the behaviour-cloning
+reference. Task-conditioned, not goal-image methods, so not in METHODS; their only section is
+``model`` (``models.config.LiberoModelConfig``), their planner the closed-loop policy."""
+
+LIBERO_REFERENCES: tuple[str, ...] = ("random", "noop", "scripted")
+"""Table 2's untrained rows: its floors (uniform random actions, the zero action) and its
+ceiling (the scripted expert that collected the demonstrations, without its noise)."""
 
 REFERENCES: tuple[str, ...] = ("random", "noop")
 """Reference rows measured under the same protocol, untrained
@@ -77,20 +87,31 @@ def load(path: str):
 
 
 def method(name: str) -> Method:
+    if name in LIBERO_METHODS:
+        return LIBERO_METHODS[name]
     if name not in METHODS:
         raise ValueError(f"unknown method {name!r}; choose from {', '.join(METHODS)}")
     return METHODS[name]
 
 
+def learned(name: str) -> bool:
+    """Is ``name`` a trained method (a goal-image one or Table 2's), not a reference row?"""
+    return name in METHODS or name in LIBERO_METHODS
+
+
 def reads_frames(name: str, model) -> bool:
     """Whether the method, with the ``model`` section ``model``, reads frames (a pixel
     encoder), rather than probe states (a state encoder, the state oracles)."""
+    if name in LIBERO_METHODS:
+        return True
     return "encoder" not in method(name).ignores and model.encoder in PIXEL_ENCODERS
 
 
 def encoder_inputs(name: str, model, env: str) -> dict:
     """The constructor arguments a method's state encoder needs (the env's probe-state size and
-    angle indices); none for pixel encoders and the oracles."""
+    angle indices); none for pixel encoders, the oracles and Table 2's methods."""
+    if name in LIBERO_METHODS:
+        return {}
     if "encoder" in method(name).ignores or model.encoder in PIXEL_ENCODERS:
         return {}
 

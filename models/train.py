@@ -43,7 +43,7 @@ from envs.files import read_json, remove_temporaries, write_json
 from models.checkpoints import promote, resume_point
 from models.config import ModelConfig, TrainConfig, check_logger
 from models.devices import check_devices, ddp_rank, device_label
-from models.methods import encoder_inputs, module_class, reads_frames
+from models.methods import encoder_inputs, load, module_class, reads_frames
 from models.methods import method as method_spec
 
 
@@ -78,7 +78,6 @@ def train(method: str, ds, out: Path, *, model: ModelConfig, section: Section,
         extra_loggers,
         stop_at_step_end,
     )
-    from models.data import SegmentDataModule
 
     spec = method_spec(method)
     out = Path(out)
@@ -111,7 +110,7 @@ def train(method: str, ds, out: Path, *, model: ModelConfig, section: Section,
         torch.set_num_threads(train.threads)
     L.seed_everything(seed, workers=True, verbose=False)
     m, t = model, train
-    dm = SegmentDataModule(ds, frame_skip=m.frame_skip, segment=section.segment,
+    dm = load(spec.data)(ds, frame_skip=m.frame_skip, segment=section.segment,
                            history=m.history, batch_size=t.batch_size, val_frac=t.val_frac,
                            seed=seed, num_workers=t.num_workers, heldout_frac=t.heldout_frac,
                            rank=rank, world=world, frames=reads_frames(method, model),

@@ -1,6 +1,6 @@
 """The results contract: what a results folder's ``meta.json`` and rows hold.
 
-The harness writes it (``harness.experiments.run``, ``harness.table2.run``) through
+The harness writes it (``harness.experiments.run``, for every experiment) through
 :func:`results_meta`, and the report reads it (``reports.results.read``) through
 :func:`parse_meta` and :func:`missing_columns`: one schema version, one definition, no guessing
 on either side. A ``meta.json`` that does not parse, or rows without the columns their stage

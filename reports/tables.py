@@ -430,6 +430,11 @@ def scaling_spec(df: pd.DataFrame, models: dict | None = None, axis: str = "max_
 # --- Table 2: LIBERO-Goal ------------------------------------------------------------------------
 LIBERO_LABEL = {"rwm_libero": ("RWM", "delta predictor + IDM, proprio fusion, task id"),
                 "bc_libero": ("BC", "action head on the same encoder, task id")}
+LIBERO_BOUNDS = {"random": ("random actions", "floor: uniform in [-1, 1]^7"),
+                 "noop": ("no-op", "floor: the zero action"),
+                 "scripted": ("scripted expert", "ceiling: the demonstrator, without noise")}
+"""Table 2's untrained rows (``models.methods.LIBERO_REFERENCES``), measured under the same
+protocol: what no learning reaches and what the demonstrator itself reaches."""
 
 
 def libero_tasks(meta: dict) -> int:
@@ -459,12 +464,12 @@ def table2_spec(df: pd.DataFrame, meta: dict | None = None, with_published: bool
         per = (df.groupby(["method", "train_seed", "task"])["success"].mean()
                .astype(float).reset_index())
         present = list(pd.unique(df["method"]))
-        order = [m for m in LIBERO_LABEL if m in present] + sorted(
-            m for m in present if m not in LIBERO_LABEL)
-        rows = []
-        for m in order:
+        learned = [m for m in LIBERO_LABEL if m in present] + sorted(
+            m for m in present if m not in LIBERO_LABEL and m not in LIBERO_BOUNDS)
+        bounds = [m for m in LIBERO_BOUNDS if m in present]
+
+        def row(m: str, label: str, how: str) -> list[str]:
             d = per[per["method"] == m]
-            label, how = LIBERO_LABEL.get(m, (m, ""))
             cells = []
             for i in range(n_tasks):
                 x = d[d["task"] == i]["success"]
@@ -472,9 +477,14 @@ def table2_spec(df: pd.DataFrame, meta: dict | None = None, with_published: bool
                 cells.append(_frac(mu, sd))
             means = d.groupby("train_seed")["success"].mean()  # mean over the evaluated tasks
             mu, sd, _ = mean_std(means)
-            rows.append([label, how] + cells + [_frac(mu, sd), str(d["train_seed"].nunique())])
-        blocks.append(Block("Ours, measured (SR per task, mean ± std across training seeds)",
-                            rows))
+            return [label, how] + cells + [_frac(mu, sd), str(d["train_seed"].nunique())]
+
+        if learned:
+            blocks.append(Block("Ours, measured (SR per task, mean ± std across training "
+                                "seeds)", [row(m, *LIBERO_LABEL.get(m, (m, ""))) for m in learned]))
+        if bounds:
+            blocks.append(Block("Floors and ceiling, measured under the same protocol",
+                                [row(m, *LIBERO_BOUNDS[m]) for m in bounds], "reference"))
     demos = meta.get("demo_success") or []
     if demos:
         by = {int(f["task"]): f for f in demos}

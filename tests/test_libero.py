@@ -1,6 +1,7 @@
-"""Table 2 (LIBERO-Goal): the RWM/BC models and their training on a tiny dataset in the Arrow
-format, the config and keys of ``harness.table2``, the table builder and the CLI's errors; with
-the simulator (``harness libero setup``), the smoke preset end to end (``slow``)."""
+"""Table 2 (LIBERO-Goal): the RWM/BC models and their training (``models.train``) on a tiny
+dataset in the Arrow format, its config, keys and cells as an experiment, the table builder and
+the CLI's errors; with the simulator (``harness libero setup``), the smoke preset end to end
+(``slow``)."""
 
 from __future__ import annotations
 
@@ -100,67 +101,155 @@ def _tiny_dataset(root, episodes=4, steps=30):
 
 
 @pytest.mark.parametrize("method", ["rwm_libero", "bc_libero"])
-def test_train_and_load_on_a_tiny_dataset(tmp_path, method, capsys):
+def test_train_and_load_on_a_tiny_dataset(tmp_path, method):
+    """Table 2's methods train through models.train like every method: checkpoints, metrics,
+    summary, an atomic model.ckpt that load_module rebuilds alone."""
     from envs.libero_demos import episode_tasks
+    from models.checkpoints import load_module
     from models.config import TrainConfig
-    from models.libero import load, train
+    from models.train import train
 
     ds = _tiny_dataset(tmp_path / "ds")
     assert set(episode_tasks(ds)) == {0, 8}
-    tcfg = TrainConfig(max_steps=3, batch_size=4, val_every=3, precision="32-true")
-    out = train(method, ds, tmp_path / "run", model=_model_cfg(), train=tcfg, seed=0)
+    tcfg = TrainConfig(max_steps=3, batch_size=4, val_every=2, precision="32-true")
+    cfg = _model_cfg()
+    out = train(method, ds, tmp_path / "run", model=cfg, section=cfg, train=tcfg, seed=0)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["steps"] == 3 and json.loads((out / "status.json").read_text())["state"] \
         == "done"
-    assert f"train {method}: 3/3 steps" in capsys.readouterr().err  # progress off a terminal
-    m = load(out)
+    assert (out / "model.ckpt").exists() and (out / "checkpoints" / "last.ckpt").exists()
+    assert (out / "metrics.csv").read_text().count("\n") >= 2
+    assert summary["device"].startswith("cpu") and summary["train_samples"] > 0
+    m = load_module(out)
     assert m.method == method and not m.training
-    assert float(m.action_std.mean()) != 1.0  # the data's statistics travel with the weights
-    assert train(method, ds, out, model=_model_cfg(), train=tcfg, seed=0) == out  # not redone
+    # the data's statistics travel with the weights
+    assert float(m.action_std.mean()) != 1.0 and float(m.proprio_std.mean()) != 1.0
+    assert train(method, ds, out, model=cfg, section=cfg, train=tcfg, seed=0) == out
 
 
-# --- harness.table2: config, keys -------------------------------------------------------------
+def test_training_resumes_where_it_stopped(tmp_path, monkeypatch):
+    """A Table 2 training interrupted at step 3 resumes from its checkpoint and ends with the
+    weights of an uninterrupted run (models.train's guarantee, now Table 2's too)."""
+    import torch
+
+    from models.config import TrainConfig
+    from models.libero import RWMLiberoModule
+    from models.train import train
+
+    ds = _tiny_dataset(tmp_path / "ds")
+    cfg = _model_cfg()
+    tcfg = TrainConfig(max_steps=5, batch_size=4, val_every=2, precision="32-true")
+    full = train("rwm_libero", ds, tmp_path / "a", model=cfg, section=cfg, seed=0, train=tcfg)
+    real = RWMLiberoModule.training_step
+
+    def interrupted(self, batch, idx):
+        if self.global_step == 3:
+            raise KeyboardInterrupt
+        return real(self, batch, idx)
+
+    monkeypatch.setattr(RWMLiberoModule, "training_step", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        train("rwm_libero", ds, tmp_path / "b", model=cfg, section=cfg, seed=0, train=tcfg)
+    assert not (tmp_path / "b" / "model.ckpt").exists()
+    monkeypatch.setattr(RWMLiberoModule, "training_step", real)
+    part = train("rwm_libero", ds, tmp_path / "b", model=cfg, section=cfg, seed=0, train=tcfg)
+    a = torch.load(full / "model.ckpt", weights_only=False)["state_dict"]
+    b = torch.load(part / "model.ckpt", weights_only=False)["state_dict"]
+    assert json.loads((part / "summary.json").read_text())["segments"] == 2
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+# --- Table 2's config, keys and jobs ------------------------------------------------------------
 def test_presets_and_overrides():
     from envs.config import ConfigError
-    from harness.table2 import PRESETS, make_config
+    from harness.config import LIBERO_PRESETS, LiberoConfig, apply_overrides, make_config
 
-    for p in PRESETS:
-        cfg = make_config(p)
+    for p in LIBERO_PRESETS:
+        cfg = make_config(p, "libero_goal")
+        assert isinstance(cfg, LiberoConfig) and cfg.preset == p
         assert cfg.model.frame_skip % cfg.data.render_every == 0
-    paper = make_config("paper")
+    paper = make_config("paper", "libero_goal")
     assert paper.model.encoder == "vit_small" and paper.eval.episodes == 50
     assert paper.eval.max_steps == 600 and paper.data.resolution % 14 == 0
-    cfg = make_config("quick", ["eval.episodes=3", "data.tasks=1,8", "model.lambda_delta=0.5"])
+    quick = make_config("quick", "libero_goal")
+    cfg = apply_overrides(quick, ["eval.episodes=3", "data.tasks=1,8", "model.lambda_delta=0.5"])
     assert cfg.eval.episodes == 3 and cfg.data.tasks == (1, 8) and cfg.model.lambda_delta == 0.5
     for bad, msg in (("eval.nope=1", "unknown key 'eval.nope'"), ("foo.x=1", "unknown config"),
                      ("eval.episodes=0", "eval.episodes"), ("data.tasks=11", "0..9"),
+                     ("eval.train_seeds=0,0", "repeats 0"), ("rwm.segment=3", "rwm"),
                      ("noequals", "expected section.field=value")):
         with pytest.raises(ConfigError, match=msg):
-            make_config("quick", [bad])
-    with pytest.raises(ConfigError, match="unknown preset"):
-        make_config("huge")
+            apply_overrides(quick, [bad])
+    with pytest.raises(ConfigError, match="unknown preset 'state' for libero_goal"):
+        make_config("state", "libero_goal")
 
 
 def test_keys_change_only_what_they_should(tmp_path):
-    from harness.table2 import dataset_dir, eval_dir, make_config, model_dir
+    from harness.config import apply_overrides, make_config
+    from harness.runs import dataset_dir, eval_dir, model_dir
 
-    base = make_config("quick")
-    ev = make_config("quick", ["eval.episodes=2", "eval.workers=1"])
-    tr = make_config("quick", ["train.lr=1e-3"])
-    assert dataset_dir(base, tmp_path) == dataset_dir(tr, tmp_path)
+    base = make_config("quick", "libero_goal")
+    ev = apply_overrides(base, ["eval.episodes=2"])
+    tr = apply_overrides(base, ["train.lr=1e-3"])
+    rt = apply_overrides(base, ["data.workers=1", "train.num_workers=2"])
+    assert dataset_dir(base, tmp_path) == dataset_dir(tr, tmp_path) == dataset_dir(rt, tmp_path)
+    assert dataset_dir(base, tmp_path).name.startswith("libero_goal-")
     assert model_dir(base, "rwm_libero", 0, tmp_path) == model_dir(ev, "rwm_libero", 0, tmp_path)
+    assert model_dir(base, "rwm_libero", 0, tmp_path) == model_dir(rt, "rwm_libero", 0, tmp_path)
     assert model_dir(base, "rwm_libero", 0, tmp_path) != model_dir(tr, "rwm_libero", 0, tmp_path)
     assert eval_dir(base, "rwm_libero", 0, tmp_path) != eval_dir(ev, "rwm_libero", 0, tmp_path)
-    assert eval_dir(base, "rwm_libero", 0, tmp_path) == eval_dir(
-        make_config("quick", ["eval.workers=1"]), "rwm_libero", 0, tmp_path)
+    assert eval_dir(base, "random", 0, tmp_path) == eval_dir(tr, "random", 0, tmp_path)
+    assert eval_dir(base, "random", 0, tmp_path) != eval_dir(base, "scripted", 0, tmp_path)
     assert model_dir(base, "bc_libero", 0, tmp_path) != model_dir(base, "rwm_libero", 0,
                                                                   tmp_path)
 
 
-def test_eval_init_states_avoid_the_demonstrations():
-    from harness.table2 import init_states, make_config
+def test_table2_is_an_experiment_with_floors_and_a_ceiling(tmp_path):
+    from envs.config import ConfigError
+    from harness.experiments import NOT_COMPARABLE, experiment, plan
 
-    cfg = make_config("quick")
+    spec = experiment("table2")
+    assert spec.table == "table2" and spec.comparability == NOT_COMPARABLE
+    p = plan("table2", preset="smoke", runs=tmp_path, overrides=["model.lambda_delta=0.5"])
+    assert [c.id for c in p.cells] == [
+        "libero_goal-rwm_libero-s0", "libero_goal-bc_libero-s0", "libero_goal-random-s0",
+        "libero_goal-noop-s0", "libero_goal-scripted-s0"]
+    kinds = [(j.kind, j.method) for j in p.jobs]
+    assert kinds.count(("collect", "")) == 1  # one dataset for every row
+    assert ("train", "rwm_libero") in kinds and ("train", "scripted") not in kinds
+    ev = next(j for j in p.jobs if j.kind == "eval" and j.method == "rwm_libero")
+    assert len(ev.deps) == 2 and all(c.cfg.model.lambda_delta == 0.5 for c in p.cells)
+    assert p.out.name.startswith("table2-smoke-")
+    for bad in (dict(envs=["pusht"]), dict(methods=["rwm"]), dict(preset="state")):
+        with pytest.raises(ConfigError):
+            plan("table2", **{"preset": "smoke", "runs": tmp_path, **bad})
+
+
+def test_table2_trains_through_the_scheduler(tmp_path):
+    """Table 2's train job runs as every job: the scheduler, stages.train, models.train (the
+    demonstrations placed where the collect job would write them)."""
+    import shutil
+
+    from harness.experiments import plan
+    from harness.runs import dataset_dir
+    from harness.scheduler import run_jobs
+    from harness.stages import is_done
+
+    p = plan("table2", preset="smoke", runs=tmp_path, methods=["bc_libero"])
+    cfg = p.cells[0].cfg
+    ds = _tiny_dataset(tmp_path / "tiny")
+    shutil.copytree(ds.root, dataset_dir(cfg, tmp_path))
+    train = [j for j in p.jobs if j.kind in ("collect", "train")]
+    assert run_jobs(train, tmp_path, 0) == {}
+    job = next(j for j in train if j.kind == "train")
+    assert is_done("train", job.folder) and (job.folder / "metrics.csv").exists()
+
+
+def test_eval_init_states_avoid_the_demonstrations():
+    from harness.config import make_config
+    from harness.libero import init_states
+
+    cfg = make_config("quick", "libero_goal")
     a = init_states(cfg, 3, 0)
     assert len(a) == cfg.eval.episodes and a.min() >= cfg.data.init_split and a.max() < 50
     assert np.array_equal(a, init_states(cfg, 3, 0)) and not np.array_equal(
@@ -226,11 +315,12 @@ def test_cli_run_table2_without_libero_is_one_line(monkeypatch, tmp_path):
 def test_table2_smoke_end_to_end(tmp_path):
     import pandas as pd
 
-    from harness.table2 import NOT_COMPARABLE, run
+    from harness.experiments import NOT_COMPARABLE, plan, run
 
-    out = run("smoke", tmp_path / "runs", log=lambda *_: None)
+    out = run(plan("table2", preset="smoke", runs=tmp_path), tmp_path, workers=1)
     meta = json.loads((out / "meta.json").read_text())
     df = pd.read_parquet(out / "episodes.parquet")
     assert meta["experiment"] == "table2" and meta["comparability"] == NOT_COMPARABLE
-    assert set(df["method"]) == {"rwm_libero", "bc_libero"} and set(df["task"]) == {8}
+    assert set(df["method"]) == {"rwm_libero", "bc_libero", "random", "noop", "scripted"}
+    assert set(df["task"]) == {8}
     assert meta["demo_success"][0]["succeeded"] >= 1 and not meta["failures"]
