@@ -52,9 +52,43 @@ POLICY_FIELDS: dict[tuple[str, str], dict[str, str]] = {
 """(env, policy) -> {policy keyword: the ``data`` field passed to it}; the fields a policy reads
 (and so the only policy fields in its dataset's key)."""
 
-for _name, _id in ENVS.items():
-    if _id not in gym.registry:
-        gym.register(id=_id, entry_point=_ENTRY[_name], disable_env_checker=True)
+BUILTIN_ENVS: tuple[str, ...] = tuple(ENVS)
+"""The envs of the harness itself (the others come from plug-ins)."""
+ENV_PACKAGES: dict[str, str] = {}
+"""Plug-in env -> ``package==version`` of the package that registered it."""
+ENV_MOTION: dict[str, tuple] = {}
+"""Plug-in env -> its provenance motion groups (``envs.plugins.EnvPlugin.motion``)."""
+
+
+def _check_env_plugin(p) -> str:
+    from envs.plugins import EnvPlugin, missing_fields
+
+    if not isinstance(p, EnvPlugin):
+        raise TypeError(f"is a {type(p).__name__}, not an envs.plugins.EnvPlugin")
+    lacks = missing_fields(p, ("name", "entry", "policies", "default_policy"))
+    if lacks:
+        raise ValueError(f"lacks {', '.join(lacks)}; set them in its EnvPlugin")
+    if p.default_policy not in p.policies:
+        raise ValueError(f"default_policy {p.default_policy!r} is not one of its policies "
+                         f"({', '.join(p.policies)})")
+    return p.name
+
+
+def _register_env_plugins() -> None:
+    from envs.plugins import load, loading_envs
+
+    with loading_envs():
+        plugins = load("envs", _check_env_plugin, set(ENVS) | {"libero_goal"})
+    for p, pkg in plugins:
+        ENVS[p.name] = p.gym_id or f"rwm-plugin/{p.name}-v0"
+        _ENTRY[p.name] = p.entry
+        POLICIES[p.name] = dict(p.policies)
+        DEFAULT_POLICY[p.name] = p.default_policy
+        ENV_PACKAGES[p.name] = pkg
+        if p.motion:
+            ENV_MOTION[p.name] = tuple(p.motion)
+
+
 
 TASK_ENVS: dict[str, str] = {"libero_goal": "rwm/LiberoGoal-v0"}
 """Envs whose goal is a task id, not an image (``envs.libero``; Table 2, with its own config
@@ -127,3 +161,11 @@ def make_policy(name: str, policy: str | None = None, **kwargs):
     policy = DEFAULT_POLICY[env] if policy is None else policy
     check_policy(env, policy)
     return _load(POLICIES[env][policy])(**kwargs)
+
+
+# last, so that a plug-in's module may import anything of ``envs`` (and what imports it)
+_register_env_plugins()
+
+for _name, _id in ENVS.items():
+    if _id not in gym.registry:
+        gym.register(id=_id, entry_point=_ENTRY[_name], disable_env_checker=True)

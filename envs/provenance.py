@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from envs import make_env
+from envs import ENV_MOTION, make_env
 from envs.files import read_json, write_json
 
 Array = np.ndarray
@@ -66,7 +66,7 @@ def motion_stats(probe: Array, episode: Array, env: str, offset: int) -> dict[st
     if len(probe) <= offset:
         return out
     same = episode[offset:] == episode[:-offset]
-    for name, idx, kind, unit in MOTION.get(env, ()):
+    for name, idx, kind, unit in MOTION.get(env) or ENV_MOTION.get(env, ()):
         d = probe[offset:, list(idx)] - probe[:-offset, list(idx)]
         if kind == "angle":
             d = _wrap(d)

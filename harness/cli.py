@@ -88,6 +88,10 @@ def guarded(fn):
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
+        from envs.plugins import ERRORS
+
+        for line in ERRORS if fn.__name__ not in ("methods_cmd", "envs_cmd") else ():
+            typer.echo(f"warning: {line}", err=True)  # the built-in rows still run
         try:
             return fn(*args, **kwargs)
         except DatasetError as e:
@@ -255,11 +259,65 @@ def train_cmd(env: EnvOpt, method: MethodOpt = "rwm", preset: PresetOpt = DEFAUL
 def eval_cmd(env: EnvOpt, method: MethodOpt = "rwm", preset: PresetOpt = DEFAULT_PRESET,
              seed: Annotated[int | None, typer.Option("--seed", help="Training seed (default: "
                                                       "every eval.train_seeds).")] = None,
+             policy: Annotated[str | None, typer.Option(
+                 "--policy", help="Evaluate an outside goal-conditioned policy instead, "
+                 "untrained here: package.module:factory, factory(env, *, seed, frame_skip) -> "
+                 "planner (docs/plugins.md); its row is marked external.")] = None,
              set_: SetOpt = None, runs: RunsOpt = None):
-    """Evaluate a method under the protocol (collecting and training what is missing) and print
-    its SR; the rows go to a results folder that ``harness report`` shows."""
+    """Evaluate a method (or, with --policy, an outside policy) under the protocol, collecting
+    and training what is missing, and print its SR; the rows go to a results folder that
+    ``harness report`` shows."""
+    overrides = list(set_ or []) + _seed_override(seed)
+    if policy is not None:
+        if method != "rwm":
+            raise UsageError("give --policy or --method, not both")
+        if any(o.split("=", 1)[0].strip() == "eval.policy" for o in overrides):
+            raise UsageError("give the policy with --policy, not --set eval.policy")
+        method, overrides = "external", overrides + [f"eval.policy={policy}"]
     _run_experiment("table1", _runs(runs), 0, preset=preset, envs=[env], methods=[method],
-                    references=False, overrides=list(set_ or []) + _seed_override(seed))
+                    references=False, overrides=overrides)
+
+
+@app.command("methods")
+@guarded
+def methods_cmd():
+    """List the methods: the built-in ones, Table 2's and the plug-ins' (with their package);
+    exit code 2 when a plug-in failed to load (its line says why)."""
+    from envs.plugins import ERRORS
+    from models.methods import LIBERO_METHODS, LIBERO_REFERENCES, METHODS, REFERENCES
+
+    for m in METHODS.values():
+        where = f"plug-in {m.package}" if m.package else "built-in"
+        typer.echo(f"{m.name:<12} {where:<24} section {m.section}, module {m.module}")
+    for m in LIBERO_METHODS.values():
+        typer.echo(f"{m.name:<12} {'built-in (table2)':<24} module {m.module}")
+    typer.echo(f"{'references':<12} {'built-in':<24} {', '.join(REFERENCES)} (table2: "
+               f"{', '.join(LIBERO_REFERENCES)}); external (harness eval --policy)")
+    _plugin_errors(ERRORS)
+
+
+@app.command("envs")
+@guarded
+def envs_cmd():
+    """List the envs: the built-in ones, LIBERO-Goal and the plug-ins' (with their package);
+    exit code 2 when a plug-in failed to load (its line says why)."""
+    from envs import BUILTIN_ENVS, DEFAULT_POLICY, ENV_PACKAGES, ENVS, POLICIES, TASK_ENVS
+    from envs.plugins import ERRORS
+
+    for name, gid in ENVS.items():
+        where = f"plug-in {ENV_PACKAGES[name]}" if name not in BUILTIN_ENVS else "built-in"
+        typer.echo(f"{name:<12} {where:<24} {gid}, policies {', '.join(POLICIES[name])} "
+                   f"(default {DEFAULT_POLICY[name]})")
+    for name, gid in TASK_ENVS.items():
+        typer.echo(f"{name:<12} {'built-in (table2)':<24} {gid}")
+    _plugin_errors(ERRORS)
+
+
+def _plugin_errors(errors: list[str]) -> None:
+    if errors:
+        for line in errors:
+            typer.echo(f"error: {line}", err=True)
+        raise typer.Exit(2)
 
 
 @app.command("probe")
@@ -392,6 +450,9 @@ def sweep_cmd(
         "--env", help="Envs of the objective (default: the study's).")] = None,
     set_: Annotated[list[str] | None, typer.Option(
         "--set", help="Config override for every trial (repeatable).")] = None,
+    method: Annotated[str | None, typer.Option(
+        "--method", help="The method whose SR is the objective (default: the study's, rwm); "
+                         "a plug-in's method too.")] = None,
     runs: RunsOpt = None,
     list_: Annotated[bool, typer.Option("--list", help="List the studies and exit.")] = False,
 ):
@@ -414,7 +475,8 @@ def sweep_cmd(
         raise UsageError(f"--workers must be >= 1, got {workers}")
     get_study(study)  # unknown or bad study: one line, exit 2
     code = run_study(study=study, preset=preset, n_trials=n_trials, storage=storage,
-                     workers=workers, runs=_runs(runs), envs=env, overrides=list(set_ or []))
+                     workers=workers, runs=_runs(runs), envs=env, overrides=list(set_ or []),
+                     method=method)
     if code:
         raise typer.Exit(code)
 

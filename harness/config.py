@@ -17,7 +17,7 @@ import json
 import typing
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, Field, field_validator, model_validator
+from pydantic import BaseModel, Field, create_model, field_validator, model_validator
 from pydantic.fields import FieldInfo
 
 from envs import DEFAULT_POLICY, MUJOCO_ENVS, TASK_ENVS, check_policy, env_name
@@ -34,7 +34,7 @@ from models.config import (
     TrainConfig,
     check_logger,
 )
-from models.methods import METHODS
+from models.methods import METHODS, SECTION_CLASSES
 from probes.config import ProbeConfig
 
 __all__ = ["ConfigError", "Config", "EvalConfig", "LiberoConfig", "LiberoEvalConfig", "PRESETS", "DEFAULT_PRESET", "SECTIONS",
@@ -80,6 +80,10 @@ class EvalConfig(Section):
     """Parallel environments per evaluation (the encoder is batched across them)."""
     strips: int = Field(3, ge=0)
     """Episodes per (env, method) drawn into the strip image."""
+    policy: str = ""
+    """The ``external`` row's policy: ``package.module:factory``, called as
+    ``factory(env, seed=eval_seed, frame_skip=model.frame_skip)`` and returning a planner
+    (``models.planners.Planner``); ``harness eval --policy`` sets it. Read by that row only."""
 
     @field_validator("eval_seeds", "train_seeds")
     @classmethod
@@ -128,6 +132,18 @@ class Config(Section):
                              f"(patch 14), got {self.data.resolution}")
         return self
 
+
+def _with_plugin_sections(base: type[Section]) -> type[Section]:
+    """``base`` with one more section per plug-in method that has its own
+    (``models.methods.SECTION_CLASSES``), defaulting to its class's defaults."""
+    if not SECTION_CLASSES:
+        return base
+    extra = {name: (cls, Field(default_factory=cls, description=(cls.__doc__ or "").strip()))
+             for name, cls in SECTION_CLASSES.items()}
+    return create_model("Config", __base__=base, __module__=__name__, **extra)
+
+
+Config = _with_plugin_sections(Config)  # type: ignore[misc]
 
 SECTIONS: tuple[str, ...] = tuple(k for k in Config.model_fields if k not in ("env", "preset"))
 
@@ -302,7 +318,7 @@ def _state_sections(preset: str, env: str) -> dict[str, dict[str, Any]]:
     render-free data at (or near) the anchors' scale. ``state_smoke`` is its tiny version for
     tests."""
     smoke = preset == "state_smoke"
-    data = dict(episodes=STATE_EPISODES[env], episode_steps=100 if env == "tworoom" else 200,
+    data = dict(episodes=STATE_EPISODES.get(env, 2000), episode_steps=100 if env == "tworoom" else 200,
                 render=False, workers=2, episodes_per_shard=100)
     train = dict(max_steps=5000, batch_size=128, val_every=1000, val_batches=20,
                  num_workers=0, precision="32-true", lr=5e-4 if env != "reacher" else 3e-4)
@@ -423,6 +439,10 @@ def check_cell(cfg: AnyConfig, method: str, final: str) -> None:
             raise ConfigError(f"{field}={seg} model steps x model.frame_skip={fs} = {seg * fs} "
                               f"env steps do not fit in an episode of data.episode_steps="
                               f"{d.episode_steps}; shorten the one or lengthen the other")
+    if method == EXTERNAL:
+        if final != "eval":
+            raise ConfigError("the external row is evaluated, never trained or probed")
+        check_policy_entry(cfg.eval.policy)
     if final == "eval":
         ev = cfg.eval
         if ev.goal_offset > d.episode_steps:
@@ -439,6 +459,29 @@ def check_cell(cfg: AnyConfig, method: str, final: str) -> None:
                               "the samples)")
     if final == "probe" and d.episodes < 2:
         raise ConfigError("probes need data.episodes >= 2 (an episode-split validation set)")
+
+
+EXTERNAL = "external"
+"""The row of an outside goal-conditioned policy (``eval.policy``), evaluated without training."""
+
+
+def check_policy_entry(path: str) -> None:
+    """An ``eval.policy`` that names a callable (importing its module); a ConfigError says
+    what is wrong."""
+    import importlib
+
+    if not path or ":" not in path:
+        raise ConfigError(f"eval.policy={path!r}: expected package.module:factory (harness eval "
+                          "--policy package.module:factory)")
+    mod, _, attr = path.partition(":")
+    try:
+        obj = getattr(importlib.import_module(mod), attr)
+    except (ImportError, AttributeError) as e:
+        raise ConfigError(f"eval.policy={path!r} cannot be loaded ({type(e).__name__}: {e}); "
+                          "install its package or fix the path") from None
+    if not callable(obj):
+        raise ConfigError(f"eval.policy={path!r} is not callable: it must be a factory "
+                          "factory(env, *, seed, frame_skip) -> planner")
 
 
 # --- serialisation and hashing --------------------------------------------------------------------

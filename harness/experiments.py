@@ -31,12 +31,14 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from envs import ENVS, env_name
+from envs import BUILTIN_ENVS, env_name
 from envs.dataset import MANIFEST
 from envs.files import read_json, write_json, write_parquet
 from envs.libero_venv import unavailable_reason
+from envs.plugins import FAILED
 from envs.provenance import provenance_for
 from harness.config import (
+    EXTERNAL,
     LIBERO_ENV,
     AnyConfig,
     Config,
@@ -48,7 +50,14 @@ from harness.config import (
 )
 from harness.runs import dataset_dir, model_dir, suffixed
 from harness.scheduler import Job, cell_jobs, merge, run_jobs
-from models.methods import LIBERO_METHODS, LIBERO_REFERENCES, METHODS, REFERENCES, learned
+from models.methods import (
+    BUILTIN_METHODS,
+    LIBERO_METHODS,
+    LIBERO_REFERENCES,
+    REFERENCES,
+    learned,
+    plugin_methods,
+)
 from reports.schema import results_meta
 
 LOSS_SETS: dict[str, tuple[bool, bool, bool]] = {
@@ -125,12 +134,13 @@ class Experiment:
     description: str
     stage: str = "eval"
     """The last stage of every cell: ``eval`` (rows in episodes.parquet) or ``probe``."""
-    methods: tuple[str, ...] = tuple(METHODS)
-    """Its learned methods (default: every method of ``models.methods``)."""
+    methods: tuple[str, ...] = BUILTIN_METHODS
+    """Its learned methods (default: every built-in method of ``models.methods``; a plug-in's
+    method runs when ``--method`` names it)."""
     references: bool = False
     """Also evaluate the reference rows (random, noop) once per env and tag."""
-    envs: tuple[str, ...] = tuple(ENVS)
-    """Its envs when ``--env`` is not given."""
+    envs: tuple[str, ...] = BUILTIN_ENVS
+    """Its envs when ``--env`` is not given (a plug-in's env runs when ``--env`` names it)."""
     tags: dict[str, tuple[str, ...]] = field(default_factory=lambda: {"": ()})
     """Tag -> the config overrides of its cells ("" : none)."""
     seeds: SeedRule = all_train_seeds
@@ -262,7 +272,13 @@ def plan(name: str, *, preset: str, runs: Path, envs: list[str] | None = None,
     method_list = list(methods or spec.methods)
     refs = spec.references if references is None else references
     valid = spec.methods + (spec.reference_rows if spec.stage == "eval" else ())
+    if spec.envs != (LIBERO_ENV,):  # a plug-in's method joins any goal-image experiment
+        valid += tuple(m for m in plugin_methods() if m not in valid)
+        if spec.stage == "eval":  # an outside policy (harness eval --policy)
+            valid += (EXTERNAL,)
     for m in method_list:
+        if m in FAILED:  # a plug-in that did not load: its own line
+            raise ConfigError(FAILED[m])
         if m not in valid:
             raise ConfigError(f"unknown method {m!r} for {name}; choose from {', '.join(valid)}")
     rows = [m for m in method_list if learned(m)] + [m for m in method_list if not learned(m)]

@@ -32,9 +32,9 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from envs import POLICY_FIELDS
+from envs import ENV_PACKAGES, POLICY_FIELDS
 from envs.libero_scripted import SCRIPT_VERSION
-from harness.config import AnyConfig, Config, LiberoConfig, stable_hash, to_dict
+from harness.config import EXTERNAL, AnyConfig, Config, LiberoConfig, stable_hash, to_dict
 from models.methods import LIBERO_METHODS, METHODS, REFERENCES, model_fields
 from models.methods import method as spec_of
 from probes.features import FEATURES_VERSION
@@ -104,7 +104,10 @@ def data_key(cfg: AnyConfig) -> dict:
     for fields in POLICY_FIELDS.values():
         for f in set(fields.values()) - read:
             d.pop(f, None)
-    return {"env": cfg.env, "data": d, "schema": 1}
+    key = {"env": cfg.env, "data": d, "schema": 1}
+    if cfg.env in ENV_PACKAGES:  # a plug-in's env: another version is another dataset
+        key["env_plugin"] = ENV_PACKAGES[cfg.env]
+    return key
 
 
 def model_key(cfg: AnyConfig, method: str, seed: int) -> dict:
@@ -123,6 +126,10 @@ def model_key(cfg: AnyConfig, method: str, seed: int) -> dict:
            spec.section: to_dict(getattr(cfg, spec.section)), "train": {**train, "seed": seed}}
     if spec.trains_on:
         key["trains_on"] = model_key(cfg, spec.trains_on, seed)
+    if spec.package:  # a plug-in's method: another version of its code is another model
+        key["plugin"] = spec.package
+    if cfg.env in ENV_PACKAGES:
+        key["env_plugin"] = ENV_PACKAGES[cfg.env]
     return key
 
 
@@ -134,12 +141,15 @@ def eval_key(cfg: AnyConfig, method: str, seed: int) -> dict:
         model = model_key(cfg, method, seed) if method in LIBERO_METHODS else \
             {"data": data_key(cfg), "method": method, "frame_skip": cfg.model.frame_skip}
         return {"model": model, "eval": ev, "init_split": cfg.data.init_split}
-    if method in REFERENCES:
+    if method in REFERENCES or method == EXTERNAL:
         model = {"data": data_key(cfg), "method": method, "frame_skip": cfg.model.frame_skip}
         fields: tuple[str, ...] = ()
     else:
         model, fields = model_key(cfg, method, seed), METHODS[method].plan_fields
     ev = {k: v for k, v in to_dict(cfg.eval).items() if k not in EVAL_RUNTIME}
+    policy = ev.pop("policy", "")  # read by the external row only (the others keep their keys)
+    if method == EXTERNAL:
+        model["policy"] = {"entry": policy, "package": module_package(policy)}
     key = {"model": model, "plan": {k: getattr(cfg.plan, k) for k in fields}, "eval": ev}
     if cfg.eval.start_split == "heldout":  # the held-out episodes are train.heldout_frac's
         key["heldout_frac"] = cfg.train.heldout_frac
@@ -230,13 +240,36 @@ def package_versions() -> dict[str, str]:
             out[pkg] = version(pkg)
         except PackageNotFoundError:
             out[pkg] = "missing"
+    for spec in [m.package for m in METHODS.values()] + list(ENV_PACKAGES.values()):
+        if spec:  # the plug-in packages
+            name, _, ver = spec.partition("==")
+            out[name] = ver
     return out
 
 
-def provenance(cfg_hash: str, device: str) -> dict[str, str]:
-    """The provenance columns of a result row; ``device`` is the device that ran the stage."""
+def module_package(entry: str) -> str:
+    """``name==version`` of the installed distribution that holds an entry point's top-level
+    module ("" for one outside any installed package, such as a script's folder)."""
+    from importlib.metadata import packages_distributions, version
+
+    top = entry.split(":")[0].split(".")[0]
+    dists = packages_distributions().get(top, [])
+    return f"{dists[0]}=={version(dists[0])}" if dists else ""
+
+
+def plugin_of(method: str, env: str) -> str:
+    """The plug-in packages a row comes from (its method's, its env's), "" for built-in ones."""
+    spec = METHODS.get(method)
+    pkgs = [spec.package if spec is not None else "", ENV_PACKAGES.get(env, "")]
+    return ", ".join(p for p in pkgs if p)
+
+
+def provenance(cfg_hash: str, device: str, plugin: str = "") -> dict[str, str]:
+    """The provenance columns of a result row; ``device`` is the device that ran the stage,
+    ``plugin`` the plug-in packages of its method or env (:func:`plugin_of`; a ``plugin``
+    column only when there is one)."""
     v = package_versions()
-    return {
+    return {**({"plugin": plugin} if plugin else {}),
         "config_hash": cfg_hash,
         "git_commit": git_commit(),
         "torch_version": v.get("torch", ""),

@@ -19,7 +19,7 @@ import numpy as np
 
 from envs import ENVS, TASK_ENVS
 from envs.files import read_json, remove_temporaries, write_json, write_parquet
-from harness.config import AnyConfig, Config, LiberoConfig, stable_hash
+from harness.config import EXTERNAL, AnyConfig, Config, LiberoConfig, stable_hash
 from harness.progress import Bar
 from harness.runs import (
     artifact_lock,
@@ -28,6 +28,8 @@ from harness.runs import (
     eval_key,
     features_path,
     model_dir,
+    module_package,
+    plugin_of,
     probe_dir,
     probe_key,
     provenance,
@@ -153,6 +155,12 @@ def evaluate(cfg: AnyConfig, method: str, seed: int, runs: Path) -> Path:
         def planner_for(eval_seed: int):
             return load(METHODS[method].planner)(module, cfg.plan, seed=eval_seed,
                                                  device=device)
+    elif method == EXTERNAL:  # an outside policy (harness eval --policy)
+        device = "cpu"
+        factory = load(cfg.eval.policy)
+
+        def planner_for(eval_seed: int):
+            return factory(cfg.env, seed=eval_seed, frame_skip=cfg.model.frame_skip)
     else:
         device = "cpu"
 
@@ -169,7 +177,7 @@ def evaluate(cfg: AnyConfig, method: str, seed: int, runs: Path) -> Path:
         h = stable_hash(eval_key(cfg, method, seed))
         write_json(out / "config.json", {"method": method, "seed": seed,
                                          "config": cfg.model_dump(mode="json"), "eval_hash": h})
-        prov = provenance(h, device_label(device))
+        prov = provenance(h, device_label(device), plugin_of(method, cfg.env))
         parts = []
         for es in ev.eval_seeds:
             part = out / f"seed{es}.parquet"
@@ -216,6 +224,8 @@ def evaluate(cfg: AnyConfig, method: str, seed: int, runs: Path) -> Path:
                 **{f"err_{k}": [r.parts[k] for r in res] for k in (res[0].parts or {})},
                 **{f"err0_{k}": [r.parts0[k] for r in res] for k in (res[0].parts0 or {})},
                 **prov,
+                **({"external_policy": ev.policy, "plugin": module_package(ev.policy)}
+                   if method == EXTERNAL else {}),
             })
             write_parquet(df, part)
             parts.append(df)
@@ -266,7 +276,7 @@ def probe(cfg: Config, method: str, seed: int, runs: Path) -> Path:
             df.insert(i, col, val)
         df["preset"] = cfg.preset
         h = stable_hash(probe_key(cfg, method, seed))
-        for k, v in provenance(h, device_label(device)).items():
+        for k, v in provenance(h, device_label(device), plugin_of(method, cfg.env)).items():
             df[k] = v
         write_parquet(df, out / "probes.parquet")
         write_json(out / "status.json", {"state": "done", "rows": len(df)})

@@ -54,6 +54,11 @@ class GoalIDMBase(WorldModelModule):
     """A goal-conditioned IDM head trained on pairs of a segment (GC-IDM, and the state
     oracle's GC policy): a subclass sets ``idm``, ``max_horizon``, ``_r2`` and ``encode``."""
 
+    frozen_encoder = True
+    """Whether the embeddings are computed without gradients (GC-IDM's frozen LeWM, the
+    oracle's fixed latent); False trains the encoder with the head (a goal-conditioned policy
+    learned end to end, such as the example plug-in's)."""
+
     def horizon_feature(self, j: torch.Tensor) -> torch.Tensor:
         """Remaining model steps (...,) -> the normalised input feature (..., 1)."""
         return (j.float() / self.max_horizon)[..., None]
@@ -64,7 +69,7 @@ class GoalIDMBase(WorldModelModule):
 
     def losses(self, batch, generator: torch.Generator | None = None) -> dict:
         k = self.mcfg.history
-        with torch.no_grad():
+        with torch.set_grad_enabled(torch.is_grad_enabled() and not self.frozen_encoder):
             emb = self.encode(self.observations(batch))  # (B, F, D)
         seg = emb[:, k - 1:].float()  # (B, L+1, D)
         acts = batch["actions"]  # (B, L, fs*A)

@@ -10,9 +10,10 @@ so importing this module imports no torch.
 from __future__ import annotations
 
 import importlib
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 
 from envs import env_spec
+from envs.plugins import when_envs_loaded
 from models.config import PIXEL_ENCODERS
 
 
@@ -38,6 +39,13 @@ class Method:
     data: str = "models.data:SegmentDataModule"
     """``package.module:Class`` of the LightningDataModule it trains on (the constructor of
     ``models.data.SegmentDataModule``)."""
+    section_class: str = ""
+    """A plug-in's own config section: ``package.module:Class`` of its pydantic model (an
+    ``envs.config.Section`` with a docstring per field), added to the config as ``section``
+    (``--set <section>.<field>=...``). Empty for a section the harness has (rwm, lewm, gcidm)."""
+    package: str = field(default="", compare=False)
+    """``name==version`` of the plug-in package that registered it ("" for a built-in one); it
+    enters the method's cache keys and each of its rows' provenance."""
 
 
 ENCODER_FIELDS = ("encoder", "latent_dim", "cnn_width", "mlp_hidden", "mlp_layers",
@@ -59,7 +67,15 @@ METHODS: dict[str, Method] = {m.name: m for m in (
     Method("oracle_gc", "models.oracle:OracleGCModule", "models.gcidm:gcidm_planner", "gcidm",
            ignores=ENCODER_FIELDS),
 )}
-"""Learned methods by name (the order of Table 1's columns of work)."""
+"""Learned methods by name (the order of Table 1's columns of work), then the plug-ins'."""
+
+BUILTIN_METHODS: tuple[str, ...] = tuple(METHODS)
+"""The harness's own learned methods: what an experiment runs when no ``--method`` is given (a
+plug-in's method runs when it is named, so installing one never changes the default tables)."""
+BUILTIN_SECTIONS = ("rwm", "lewm", "gcidm")
+"""The method sections of the harness's config (``models.config``)."""
+SECTION_CLASSES: dict[str, type] = {}
+"""A plug-in section's name -> its pydantic class (``harness.config.Config`` adds it)."""
 
 LIBERO_METHODS: dict[str, Method] = {m.name: m for m in (
     Method("rwm_libero", "models.libero:RWMLiberoModule", "models.libero:LiberoPolicy", "model",
@@ -130,3 +146,59 @@ def model_fields(name: str, model: dict) -> dict:
 def module_class(name: str):
     """The LightningModule class of a learned method."""
     return load(method(name).module)
+
+
+# --- plug-ins (envs.plugins) ----------------------------------------------------------------------
+def _check_plugin(m) -> str:
+    from envs.config import Section
+    from envs.plugins import missing_fields
+    from models.config import PlanConfig
+
+    if not isinstance(m, Method):
+        raise TypeError(f"is a {type(m).__name__}, not a models.methods.Method")
+    lacks = missing_fields(m, ("name", "module", "planner", "section"))
+    if lacks:
+        raise ValueError(f"lacks {', '.join(lacks)}; set them in its Method")
+    bad = [f for f in m.plan_fields if f not in PlanConfig.model_fields]
+    if bad:
+        raise ValueError(f"plan_fields {', '.join(bad)} are not plan fields (choose from "
+                         f"{', '.join(PlanConfig.model_fields)})")
+    if m.trains_on and m.trains_on not in METHODS:
+        raise ValueError(f"trains_on {m.trains_on!r} is not a method")
+    if m.section in BUILTIN_SECTIONS or m.section in ("model", "train", "plan", "data", "eval",
+                                                       "probe"):
+        if m.section_class:
+            raise ValueError(f"section {m.section!r} is the harness's own; name its own "
+                             "section otherwise, or drop section_class to read the harness's")
+        return m.name
+    if not m.section_class:
+        raise ValueError(f"section {m.section!r} needs its section_class "
+                         "(package.module:Class of a pydantic envs.config.Section)")
+    try:
+        cls = load(m.section_class)
+    except Exception as e:
+        raise ValueError(f"section_class {m.section_class!r} cannot be imported "
+                         f"({type(e).__name__}: {e})") from None
+    if not (isinstance(cls, type) and issubclass(cls, Section)):
+        raise TypeError(f"section_class {m.section_class!r} is not an envs.config.Section")
+    known = SECTION_CLASSES.get(m.section)
+    if known is not None and known is not cls:
+        raise ValueError(f"section {m.section!r} is another plug-in's; name it otherwise")
+    SECTION_CLASSES[m.section] = cls
+    return m.name
+
+
+def _register_plugins() -> None:
+    from envs.plugins import load as load_plugins
+
+    taken = set(METHODS) | set(LIBERO_METHODS) | set(REFERENCES) | set(LIBERO_REFERENCES)
+    for m, pkg in load_plugins("methods", _check_plugin, taken):
+        METHODS[m.name] = replace(m, package=pkg)
+
+
+def plugin_methods() -> dict[str, Method]:
+    """The learned methods that plug-ins registered."""
+    return {k: m for k, m in METHODS.items() if m.package}
+
+
+when_envs_loaded(_register_plugins)

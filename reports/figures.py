@@ -208,7 +208,7 @@ def scaling_figure(df: pd.DataFrame | None, out: Path, models: dict | None = Non
             s = long[(long["env"] == e) & (long["method"] == m)].sort_values(axis)
             if len(s):
                 ax.plot(s[axis].astype(int), s["mean"].astype(float), ls, marker="o",
-                        color=COLORS[m], label=method_label(m))
+                        color=COLORS.get(m, "#718096"), label=method_label(m))
         pv = paper.values.get(e) if paper else None
         if pv is not None:
             ax.axhline(pv.mean, ls=":", color=COLORS["rwm"], lw=1.2, label="RWM (published)")

@@ -22,7 +22,7 @@ ENV_LABEL = {"pusht": "PushT", "cube": "Cube", "reacher": "Reacher", "tworoom": 
              "macro": "Macro"}
 METHOD_LABEL = {"rwm": "RWM", "lewm": "LeWM (CEM)", "gcidm": "GC-IDM",
                 "oracle": "state oracle", "oracle_gc": "GC state oracle",
-                "random": "random actions", "noop": "no-op"}
+                "random": "random actions", "noop": "no-op", "external": "external policy"}
 METHOD_INFERENCE = {"rwm": "Representation plan + IDM", "lewm": "CEM", "gcidm":
                     "Goal-conditioned IDM", "oracle": "RWM plan + IDM on the true state",
                     "oracle_gc": "GC policy on the true state",
@@ -33,6 +33,8 @@ CEILING = ("oracle", "oracle_gc")
 on the true state) and, in the state track, the GC policy on the true state (the GC-IDM head
 over the state oracle's fixed latent)."""
 REFERENCE = ("random", "noop")
+EXTERNAL = ("external",)
+"""The row of an outside policy (``harness eval --policy``)."""
 LOSS_TERMS = ("loss_int", "loss_enc", "loss_consist")
 """The row columns of Table 3's loss switches (written by the runner from each cell's config)."""
 
@@ -46,6 +48,21 @@ def env_label(e: str) -> str:
 
 def method_label(m: str) -> str:
     return METHOD_LABEL.get(m, str(m))
+
+
+def method_inference(m: str, df: pd.DataFrame | None = None) -> str:
+    """A method's Inference cell: the built-in one's, else where its rows come from (a plug-in
+    package's method, or an outside policy evaluated by ``harness eval --policy``)."""
+    if m in METHOD_INFERENCE:
+        return METHOD_INFERENCE[m]
+    if df is None or not len(df) or "method" not in df:
+        return ""
+    rows = df[df["method"] == m]
+    if "external_policy" in rows and rows["external_policy"].notna().any():
+        return f"external policy {rows['external_policy'].dropna().iloc[0]}"
+    if "plugin" in rows and rows["plugin"].notna().any():
+        return f"plug-in {rows['plugin'].dropna().iloc[0]}"
+    return ""
 
 
 def envs_in(df: pd.DataFrame) -> list[str]:
@@ -149,8 +166,12 @@ def table1_spec(df: pd.DataFrame, with_published: bool = True,
             if not len(d):
                 continue
             long = sr_long(df, hard_only=hard)
-            groups = [("measured", [m for m in order if m not in REFERENCE + CEILING],
+            groups = [("measured", [m for m in order if m not in REFERENCE + CEILING
+                                    + EXTERNAL],
                        f"Ours, measured ({label})", long, d),
+                      ("measured", [m for m in order if m in EXTERNAL],
+                       f"External policies, evaluated here, not trained here ({label})", long,
+                       d),
                       ("reference", [m for m in order if m in CEILING],
                        _ceiling_title([m for m in order if m in CEILING], label), long, d),
                       ("reference", [m for m in order if m in REFERENCE],
@@ -162,7 +183,7 @@ def table1_spec(df: pd.DataFrame, with_published: bool = True,
                               f"(they use no observation) ({label})",
                               sr_long(borrowed, hard_only=hard), bd)
             for kind, members, title, lg, dd in groups:
-                rows = [[method_label(m), METHOD_INFERENCE.get(m, "")]
+                rows = [[method_label(m), method_inference(m, df)]
                         + _cells(lg, "method", m, envs) + [_seeds(dd, method=m)]
                         for m in members]
                 if rows:

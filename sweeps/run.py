@@ -134,7 +134,8 @@ def shortfall(study, definition: Study, n_target: int, rdb: bool, pids: set[int]
 def run_sweep(study: str | Study = "default", *, preset: str = DEFAULT_PRESET,
               n_trials: int | None = None, storage: str | None = None, workers: int = 1,
               runs: str | Path | None = None, envs: list[str] | None = None,
-              overrides: list[str] | tuple[str, ...] = (), objective=None, progress=None,
+              overrides: list[str] | tuple[str, ...] = (), method: str | None = None,
+              objective=None, progress=None,
               heartbeat: tuple[int, int] | None = None, poll_s: float = POLL_S) -> SweepResult:
     """Run (or continue) a study until ``n_trials`` trials are COMPLETE or PRUNED.
 
@@ -160,13 +161,16 @@ def run_sweep(study: str | Study = "default", *, preset: str = DEFAULT_PRESET,
     except ValueError as e:
         raise StudyError(str(e)) from None
     default_envs = tuple(env_name(e) for e in definition.envs)
-    definition = replace(definition, envs=env_list)
+    other = method if method and method != definition.method else ""
+    definition = replace(definition, envs=env_list, method=other or definition.method)
+    if other:  # another method's SR is the objective (a plug-in's, say): validated as the study's
+        definition.validate()
     overrides = tuple(overrides or ())
     for e in env_list:  # bad presets and overrides fail here, before any storage is touched
         apply_overrides(make_config(preset, e), list(overrides))
     heartbeat = heartbeat or (HEARTBEAT_S, GRACE_S)
     root = runs_root(runs)
-    key = study_key(definition.name, preset, env_list, default_envs, overrides)
+    key = study_key(definition.name, preset, env_list, default_envs, overrides, other)
     spec = resolve(storage, root, key)
     rdb = is_rdb(spec)
     store = open_storage(spec, heartbeat=heartbeat)

@@ -44,10 +44,14 @@ class StorageError(ConfigError):
 
 
 def study_key(study: str, preset: str, envs: tuple[str, ...] | list[str],
-              default_envs: tuple[str, ...] | list[str], overrides: list[str] | tuple = ()) -> str:
-    """``<study>-<preset>``, with a hash suffix for non-default envs or any overrides."""
+              default_envs: tuple[str, ...] | list[str], overrides: list[str] | tuple = (),
+              method: str = "") -> str:
+    """``<study>-<preset>``, with a hash suffix for non-default envs, any overrides or another
+    method than the study's (``method``: the one given, "" when it is the study's)."""
     key = f"{study}-{preset}"
     extra = {}
+    if method:
+        extra["method"] = method
     if tuple(envs) != tuple(default_envs):
         extra["envs"] = list(envs)
     if overrides:
