@@ -61,13 +61,9 @@ ENV_MOTION: dict[str, tuple] = {}
 
 
 def _check_env_plugin(p) -> str:
-    from envs.plugins import EnvPlugin, missing_fields
+    from envs.plugins import EnvPlugin, require
 
-    if not isinstance(p, EnvPlugin):
-        raise TypeError(f"is a {type(p).__name__}, not an envs.plugins.EnvPlugin")
-    lacks = missing_fields(p, ("name", "entry", "policies", "default_policy"))
-    if lacks:
-        raise ValueError(f"lacks {', '.join(lacks)}; set them in its EnvPlugin")
+    require(p, EnvPlugin, ("name", "entry", "policies", "default_policy"))
     if p.default_policy not in p.policies:
         raise ValueError(f"default_policy {p.default_policy!r} is not one of its policies "
                          f"({', '.join(p.policies)})")

@@ -132,6 +132,12 @@ def _fail(name: str, line: str) -> None:
     FAILED.setdefault(name, line)
 
 
-def missing_fields(obj, required: tuple[str, ...]) -> list[str]:
-    """The ``required`` attributes ``obj`` lacks or leaves empty."""
-    return [f for f in required if not getattr(obj, f, None)]
+def require(obj, cls: type, fields: tuple[str, ...]) -> None:
+    """``obj`` is a ``cls`` with every one of ``fields`` set (TypeError or ValueError saying
+    which is not, for :func:`load`'s line)."""
+    if not isinstance(obj, cls):
+        raise TypeError(f"expected {cls.__module__}.{cls.__qualname__}, got "
+                        f"{type(obj).__name__}")
+    lacks = [f for f in fields if not getattr(obj, f, None)]
+    if lacks:
+        raise ValueError(f"lacks {', '.join(lacks)}; set them in its {cls.__name__}")

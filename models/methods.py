@@ -151,14 +151,10 @@ def module_class(name: str):
 # --- plug-ins (envs.plugins) ----------------------------------------------------------------------
 def _check_plugin(m) -> str:
     from envs.config import Section
-    from envs.plugins import missing_fields
+    from envs.plugins import require
     from models.config import PlanConfig
 
-    if not isinstance(m, Method):
-        raise TypeError(f"is a {type(m).__name__}, not a models.methods.Method")
-    lacks = missing_fields(m, ("name", "module", "planner", "section"))
-    if lacks:
-        raise ValueError(f"lacks {', '.join(lacks)}; set them in its Method")
+    require(m, Method, ("name", "module", "planner", "section"))
     bad = [f for f in m.plan_fields if f not in PlanConfig.model_fields]
     if bad:
         raise ValueError(f"plan_fields {', '.join(bad)} are not plan fields (choose from "

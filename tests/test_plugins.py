@@ -85,7 +85,8 @@ def test_a_broken_plugin_is_one_line_and_the_builtins_still_run(tmp_path):
     text = "\n".join(errors)
     assert "cannot be imported" in text and "pip uninstall bad-plugin" in text
     assert "the name 'rwm' is taken" in text and "needs its section_class" in text
-    assert "not a models.methods.Method" in text and "not an envs.plugins.EnvPlugin" in text
+    assert "expected models.methods.Method, got function" in text
+    assert "expected envs.plugins.EnvPlugin, got Method" in text
     assert "rwm " in r.stdout  # the built-in rows are still there
     r = _harness("envs", paths=paths)
     assert r.returncode == 2 and "pusht" in r.stdout
