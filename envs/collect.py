@@ -27,6 +27,7 @@ from envs.dataset import (
     SCHEMA_VERSION,
     SHARD_KEYS,
     TrajectoryDataset,
+    content_hash,
     episode_table,
     sha256_file,
     write_shard,
@@ -156,9 +157,6 @@ def collect(env_name: str, data: DataConfig, out: str | Path, *,
     shards = [entries[k] for k in range(len(groups))]
     spec = env_spec(env_name)
     rows = sum(s["rows"] for s in shards)
-    content = "".join(s["sha256"] for s in shards)
-    import hashlib
-
     manifest = {
         "schema_version": SCHEMA_VERSION,
         "env": env_name,
@@ -178,7 +176,7 @@ def collect(env_name: str, data: DataConfig, out: str | Path, *,
         "probe_state_names": list(spec.probe_state_names),
         "bytes": sum(s["bytes"] for s in shards),
         "collect_wall_s": round(wall, 2),
-        "content_hash": hashlib.sha256(content.encode()).hexdigest()[:16],
+        "content_hash": content_hash(shards),
         "config": {"env": env_name, "data": data.model_dump(mode="json")},
         "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
         "shards": shards,

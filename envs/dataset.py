@@ -37,7 +37,14 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from envs.files import ArtifactError, DiskFull, atomic_write_bytes, read_json, write_json
+from envs.files import (
+    ArtifactError,
+    DiskFull,
+    atomic_write_bytes,
+    read_json,
+    sha256_file,
+    write_json,
+)
 
 SCHEMA_VERSION = 1
 MANIFEST = "manifest.json"
@@ -47,12 +54,6 @@ class DatasetError(ArtifactError):
     """A dataset that is missing, incomplete, corrupted, or not the one asked for."""
 
 
-def sha256_file(path: Path, chunk: int = 1 << 22) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
-    return h.hexdigest()
 
 
 def episode_table(rows: dict[str, np.ndarray]) -> pa.Table:
@@ -132,6 +133,31 @@ def _reopen(root: str, env_id: str | None) -> TrajectoryDataset:
     return TrajectoryDataset(root, env_id=env_id, verify=False)
 
 
+def content_hash(shards: list[dict]) -> str:
+    """A dataset's content hash: of its shards' checksums, in order (the collectors write it)."""
+    return hashlib.sha256("".join(e["sha256"] for e in shards).encode()).hexdigest()[:16]
+
+
+def manifest_inconsistency(m: dict) -> str:
+    """What is inconsistent in a manifest's own records ("" when nothing): its content hash
+    against its shard list, a shard listed twice, its row and byte totals against the shards'."""
+    shards = m["shards"]
+    files = [e["file"] for e in shards]
+    twice = sorted({f for f in files if files.count(f) > 1})
+    if twice:
+        return f"shard {twice[0]} is listed {files.count(twice[0])} times"
+    sums = [e["sha256"] for e in shards]
+    if len(set(sums)) != len(sums):
+        return "two shard entries have the same checksum (one shard listed under two names)"
+    if content_hash(shards) != m["content_hash"]:
+        return "its content hash does not match its shard list"
+    if sum(int(e["rows"]) for e in shards) != m["rows"]:
+        return f"its rows {m['rows']} != the sum of its shards' rows"
+    if "bytes" in m and sum(int(e["bytes"]) for e in shards) != m["bytes"]:
+        return f"its bytes {m['bytes']} != the sum of its shards' bytes"
+    return ""
+
+
 class TrajectoryDataset:
     """A memory-mapped dataset folder. ``len(ds)`` is the number of rows (env steps)."""
 
@@ -161,6 +187,9 @@ class TrajectoryDataset:
             )
         if env_id is not None and m.get("env_id") != env_id:
             raise DatasetError(f"{self.root}: dataset is for {m.get('env_id')}, not {env_id}")
+        edited = manifest_inconsistency(m)
+        if edited:
+            raise DatasetError(f"{mpath}: {edited} (an edited or damaged manifest); {again}")
         self._env_id_arg, self._verify_arg = env_id, verify
         self.has_frames = bool(m.get("frames", True))
         """Whether the shards hold images (False: collected with ``data.render=false``)."""
@@ -223,6 +252,10 @@ class TrajectoryDataset:
         self.probe_state = np.concatenate(small["probe_state"]).astype(np.float32)
         if len(self.episode) != m["rows"]:
             raise DatasetError(f"{self.root}: {len(self.episode)} rows != {m['rows']}; {again}")
+        n_eps = len(np.unique(self.episode))
+        if "episodes" in m and n_eps != m["episodes"]:
+            raise DatasetError(f"{mpath}: {m['episodes']} episodes, the shards hold {n_eps} "
+                               f"(an edited or damaged manifest); {again}")
         sizes = [t.num_rows for t in self._tables]
         self._offsets = np.concatenate([[0], np.cumsum(sizes)])
         # Episode bounds: first and last row of each row's episode.

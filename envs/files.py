@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import hashlib
 import io
 import json
 import os
@@ -105,11 +106,49 @@ def read_json(path: Path, default=None):
         return default
 
 
-def write_parquet(df, path: Path) -> None:
-    """A pandas DataFrame to ``path`` (without its index)."""
+def write_parquet(df, path: Path) -> str:
+    """A pandas DataFrame to ``path`` (without its index); returns the file's sha256, which
+    the writer records where the readers check it (:func:`read_parquet`)."""
     buf = io.BytesIO()
     df.to_parquet(buf, index=False)
     atomic_write_bytes(path, buf.getbuffer())
+    return hashlib.sha256(buf.getbuffer()).hexdigest()
+
+
+def sha256_file(path: str | Path, chunk: int = 1 << 22) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+class ChecksumMismatch(ArtifactError):
+    """A file that is not what its writer recorded (modified or damaged since)."""
+
+
+def verify(path: str | Path, sha256: str | None, fix: str) -> None:
+    """Raise :class:`ChecksumMismatch` (one line naming the file and ``fix``) unless ``path``
+    exists and has the checksum ``sha256`` its writer recorded."""
+    path = Path(path)
+    if not path.is_file():
+        raise ChecksumMismatch(f"{path}: missing, though its writer recorded it; {fix}")
+    if sha256 is None or sha256_file(path) != sha256:
+        what = "has no recorded checksum" if sha256 is None else \
+            "does not match the checksum recorded when it was written (modified or damaged)"
+        raise ChecksumMismatch(f"{path}: {what}; {fix}")
+
+
+def read_parquet(path: str | Path, sha256: str | None, fix: str):
+    """The rows of a parquet file after :func:`verify`; an unreadable one is a
+    ChecksumMismatch too (one line)."""
+    import pandas as pd
+
+    verify(path, sha256, fix)
+    try:
+        return pd.read_parquet(path)
+    except Exception as e:  # valid checksum, unreadable file: written damaged
+        raise ChecksumMismatch(f"{path}: unreadable ({type(e).__name__}: {e}); {fix}") from None
 
 
 def remove_temporaries(folder: str | Path) -> list[Path]:

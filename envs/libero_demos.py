@@ -138,11 +138,10 @@ def demo_episode(env: LiberoGoal, policy: LiberoScripted, rng, *, init: int, max
 def collect_demos(cfg: LiberoDataConfig, out: str | Path, *, progress=None) -> Path:
     """Collect the scripted demonstrations of ``cfg`` into the dataset folder ``out`` (the
     harness's Arrow format; a task with no successful demonstration has no shard)."""
-    import hashlib
     from concurrent.futures import ProcessPoolExecutor, as_completed
     from multiprocessing import get_context
 
-    from envs.dataset import MANIFEST, SCHEMA_VERSION, TrajectoryDataset
+    from envs.dataset import MANIFEST, SCHEMA_VERSION, TrajectoryDataset, content_hash
 
     out = Path(out)
     if (out / MANIFEST).exists():
@@ -194,8 +193,7 @@ def collect_demos(cfg: LiberoDataConfig, out: str | Path, *, progress=None) -> P
         "env_steps": sum(sum(f["lengths"]) for f in facts), "action_dim": 7,
         "probe_state_names": list(LiberoGoal.spec_info.probe_state_names),
         "bytes": sum(s["bytes"] for s in shards), "collect_wall_s": round(wall, 2),
-        "content_hash": hashlib.sha256("".join(s["sha256"] for s in shards).encode()
-                                       ).hexdigest()[:16],
+        "content_hash": content_hash(shards),
         "config": {"env": "libero_goal", "data": cfg.model_dump(mode="json")},
         "created": time.strftime("%Y-%m-%dT%H:%M:%S"), "shards": shards,
         "episode_task": episode_task, "demo_success": facts,

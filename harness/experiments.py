@@ -33,7 +33,7 @@ from pathlib import Path
 
 from envs import BUILTIN_ENVS, env_name
 from envs.dataset import MANIFEST
-from envs.files import read_json, write_json, write_parquet
+from envs.files import read_json, sha256_file, write_json, write_parquet
 from envs.libero_venv import unavailable_reason
 from envs.plugins import FAILED
 from envs.provenance import provenance_for
@@ -48,8 +48,10 @@ from harness.config import (
     make_config,
     to_dict,
 )
+from harness.rows import read_rows
 from harness.runs import dataset_dir, model_dir, suffixed
 from harness.scheduler import Job, cell_jobs, merge, run_jobs
+from harness.stages import is_done
 from models.methods import (
     BUILTIN_METHODS,
     LIBERO_METHODS,
@@ -393,9 +395,8 @@ def run(p: Plan, runs: Path, workers: int = 2, cluster=None) -> Path:
             datasets[entry["dataset"]] = _dataset_facts(data, c.cfg)
         if learned(c.method):  # the trained model's validation metrics (scaling curves)
             entry["model"] = _model_facts(model_dir(c.cfg, c.method, c.seed, runs), runs)
-        rows = c.folder / p.spec.rows_file
-        if rows.exists():
-            df = pd.read_parquet(rows)
+        if is_done(p.spec.stage, c.folder):  # checked against its checksum: one line if not
+            df = read_rows(p.spec.stage, c.folder)
             df["cell"], df["tag"] = c.id, c.tag
             for key in tag_keys:  # the setting each tag varies, as a column (loss_int, h, ...)
                 df[key.split(".", 1)[1]] = _get(c.cfg, key)
@@ -412,14 +413,18 @@ def run(p: Plan, runs: Path, workers: int = 2, cluster=None) -> Path:
             shutil.copyfile(fails, p.out / entry["failure_strip"])
         cells[c.id] = entry
     full = pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()
-    write_parquet(full, p.out / p.spec.rows_file)
+    checksums = {p.spec.rows_file: write_parquet(full, p.out / p.spec.rows_file)}
+    for entry in cells.values():  # the strips the report embeds
+        for key in ("strip", "failure_strip"):
+            if entry.get(key):
+                checksums[entry[key]] = sha256_file(p.out / entry[key])
     write_json(p.out / "meta.json", results_meta(
         experiment=p.spec.name, description=p.spec.description, table=p.spec.table,
         preset=p.preset,
         stage=p.spec.stage, rows=p.spec.rows_file, envs=p.envs, methods=p.methods,
         seeds=p.seeds, tags={t: list(o) for t, o in p.spec.tags.items()},
         overrides=p.overrides, protocol=_protocol(p), cells=cells, datasets=datasets,
-        comparability=p.spec.comparability,
+        comparability=p.spec.comparability, checksums=checksums,
         demo_success=[f for d in datasets.values() for f in d.get("demo_success", [])],
         failures=failures, wall_s=round(time.perf_counter() - t0, 1),
         created=time.strftime("%Y-%m-%dT%H:%M:%S")))

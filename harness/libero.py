@@ -24,11 +24,11 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from envs.files import write_json, write_parquet
 from envs.libero import TASKS, LiberoGoal
 from envs.libero_scripted import LiberoScripted
 from harness.config import LiberoConfig, stable_hash
 from harness.progress import Bar
+from harness.rows import finish_rows, read_part, write_part
 from harness.runs import eval_key, provenance
 from models.checkpoints import load_module
 from models.devices import device_label, run_device
@@ -119,8 +119,9 @@ def evaluate(cfg: LiberoConfig, method: str, seed: int, out: Path, run: Path | N
     with Bar(f"eval libero_goal {method} s{seed}", per_task * len(ev.tasks)) as bar:
         for k, task in enumerate(ev.tasks):
             part = out / f"task{task}.parquet"
-            if part.exists():
-                parts.append(pd.read_parquet(part))
+            done = read_part(part)
+            if done is not None:
+                parts.append(done)
                 continue
             ticks = iter(range(k * per_task + 1, (k + 1) * per_task + 1))
             df = pd.DataFrame(run_task(cfg, actor, task, lambda it=ticks, t=task: bar.update(
@@ -134,9 +135,7 @@ def evaluate(cfg: LiberoConfig, method: str, seed: int, out: Path, run: Path | N
             df["h"] = ev.h
             for key, v in prov.items():
                 df[key] = v
-            write_parquet(df, part)
+            write_part(df, part)
             parts.append(df)
     full = pd.concat(parts, ignore_index=True).sort_values(["task", "eval_seed", "episode"])
-    write_parquet(full, out / "episodes.parquet")
-    write_json(out / "status.json", {"state": "done", "episodes": len(full),
-                                     "sr": float(full.success.mean())})
+    finish_rows(out, "eval", full, episodes=len(full), sr=float(full.success.mean()))

@@ -37,6 +37,7 @@ from pathlib import Path
 from envs.files import read_json, write_json
 from envs.procs import tree_rss
 from harness.config import ConfigError, apply_overrides, from_dict
+from harness.rows import read_rows
 from harness.runs import dataset_dir, eval_dir, model_dir, probe_dir
 
 MEASURE_DIR = "measure"
@@ -244,9 +245,7 @@ def _facts(kind: str, folder: Path) -> dict:
                    ckpt=du(folder / "checkpoints" / "last.ckpt")
                    if (folder / "checkpoints" / "last.ckpt").exists() else 0)
     elif kind == "eval":
-        import pandas as pd
-
-        df = pd.read_parquet(folder / "episodes.parquet")
+        df = read_rows("eval", folder)
         out.update(episodes=len(df), episode_s=float(df.wall_s.mean()),
                    plan_s=float(df.plan_s.mean()), episode_sum_s=float(df.wall_s.sum()))
     return out

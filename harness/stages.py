@@ -18,9 +18,14 @@ from pathlib import Path
 import numpy as np
 
 from envs import ENVS, TASK_ENVS
-from envs.files import read_json, remove_temporaries, write_json, write_parquet
+from envs.files import (
+    read_json,
+    remove_temporaries,
+    write_json,
+)
 from harness.config import EXTERNAL, AnyConfig, Config, LiberoConfig, stable_hash
 from harness.progress import Bar
+from harness.rows import ROWS, finish_rows, read_part, write_part
 from harness.runs import (
     artifact_lock,
     dataset_dir,
@@ -45,7 +50,8 @@ class MissingInput(RuntimeError):
 
 
 def is_done(kind: str, folder: Path) -> bool:
-    """Is the artifact of a ``kind`` stage at ``folder`` complete?"""
+    """Is the artifact of a ``kind`` stage at ``folder`` complete? (A folder whose status says
+    done but whose model or rows file is gone is not: the stage builds it again.)"""
     folder = Path(folder)
     if kind == "collect":
         return (folder / "manifest.json").exists()
@@ -53,7 +59,7 @@ def is_done(kind: str, folder: Path) -> bool:
     done = isinstance(status, dict) and status.get("state") == "done"
     if kind == "train":
         return done and (folder / "model.ckpt").exists()
-    return done
+    return done and (folder / ROWS.get(kind, "status.json")).exists()
 
 
 def env_id(env: str) -> str:
@@ -181,12 +187,10 @@ def evaluate(cfg: AnyConfig, method: str, seed: int, runs: Path) -> Path:
         parts = []
         for es in ev.eval_seeds:
             part = out / f"seed{es}.parquet"
-            if part.exists():
-                try:
-                    parts.append(pd.read_parquet(part))
-                    continue
-                except Exception:  # damaged by something else than us: evaluated again
-                    part.unlink()
+            done = read_part(part)  # damaged or unverifiable: evaluated again
+            if done is not None:
+                parts.append(done)
+                continue
             planner = planner_for(es)
             starts = sample_starts(ds, ev, es, episodes)
             goals = starts + ev.goal_offset
@@ -227,12 +231,10 @@ def evaluate(cfg: AnyConfig, method: str, seed: int, runs: Path) -> Path:
                 **({"external_policy": ev.policy, "plugin": module_package(ev.policy)}
                    if method == EXTERNAL else {}),
             })
-            write_parquet(df, part)
+            write_part(df, part)
             parts.append(df)
         full = pd.concat(parts, ignore_index=True)
-        write_parquet(full, out / "episodes.parquet")
-        write_json(out / "status.json", {"state": "done", "episodes": len(full),
-                                         "sr": float(full.success.mean())})
+        finish_rows(out, "eval", full, episodes=len(full), sr=float(full.success.mean()))
     return out
 
 
@@ -278,8 +280,7 @@ def probe(cfg: Config, method: str, seed: int, runs: Path) -> Path:
         h = stable_hash(probe_key(cfg, method, seed))
         for k, v in provenance(h, device_label(device), plugin_of(method, cfg.env)).items():
             df[k] = v
-        write_parquet(df, out / "probes.parquet")
-        write_json(out / "status.json", {"state": "done", "rows": len(df)})
+        finish_rows(out, "probe", df, rows=len(df))
     return out
 
 

@@ -10,6 +10,7 @@ harness names its artifacts.
 
 from __future__ import annotations
 
+import hashlib
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -62,6 +63,27 @@ class ResultSet:
         return self.path / rel if rel else None
 
 
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(1 << 22):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _checksum_error(folder: Path, checksums: dict[str, str]) -> str:
+    """The first file of a results folder that is missing or not what its writer recorded
+    (its rows file, its strips), as one line; "" when every one checks."""
+    for name, sha in checksums.items():
+        path = folder / name
+        if not path.is_file():
+            return f"{name} is missing (meta.json records it)"
+        if _sha256(path) != sha:
+            return (f"{name} does not match the checksum in meta.json (modified or damaged "
+                    "since it was written)")
+    return ""
+
+
 def read(folder: Path) -> ResultSet:
     """A results folder; a missing, unreadable or foreign meta.json or rows file is recorded in
     ``error`` rather than raised."""
@@ -78,6 +100,10 @@ def read(folder: Path) -> ResultSet:
         rs.meta = parse_meta(rs.meta).model_dump(mode="json")
     except SchemaError as e:
         rs.error = str(e)
+        return rs
+    bad = _checksum_error(rs.path, rs.meta["checksums"])
+    if bad:
+        rs.error = bad
         return rs
     rows = rs.path / rs.meta["rows"]
     if rows.exists():

@@ -16,10 +16,10 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 """The version of ``meta.json`` written and read; a reader refuses any other (version 2 added
-``table``; a folder of version 1 is rebuilt from its cached cells by rerunning its
-experiment)."""
+``table``, version 3 ``checksums``; an older folder is rebuilt from its cached cells by rerunning
+its experiment)."""
 
 TABLE_KINDS = ("table1", "table2", "table3", "closeloop", "probes", "scaling", "tagged")
 """The tables the report draws (``reports.tables.TABLES``): the experiment spec names its kind,
@@ -71,7 +71,7 @@ class CellMeta(_Strict):
 class ResultsMeta(_Strict):
     """A results folder's ``meta.json``."""
 
-    schema_version: Literal[2] = SCHEMA_VERSION
+    schema_version: Literal[3] = SCHEMA_VERSION
     experiment: str
     description: str = ""
     table: Literal[TABLE_KINDS]  # type: ignore[valid-type]
@@ -100,6 +100,9 @@ class ResultsMeta(_Strict):
     """Why the rows are not comparable to the published ones, when they are not (Table 2)."""
     demo_success: list[dict[str, Any]] = Field(default_factory=list)
     """Table 2: the scripted demonstrations' success per task."""
+    checksums: dict[str, str]
+    """The sha256 of the rows file and of each strip (paths relative to the folder), written
+    with them; the reader checks them (``reports.results.read``)."""
     stage_wall_s: dict[str, float] = Field(default_factory=dict)
     """Table 2: the wall time of each stage."""
 
@@ -118,7 +121,7 @@ def parse_meta(obj: Any) -> ResultsMeta:
     version = obj.get("schema_version")
     if version != SCHEMA_VERSION:
         raise SchemaError(f"meta.json schema version {version!r}; this report reads version "
-                          f"{SCHEMA_VERSION}")
+                          f"{SCHEMA_VERSION} (rerun its experiment: finished stages are reused)")
     try:
         return ResultsMeta.model_validate(obj)
     except ValidationError as e:

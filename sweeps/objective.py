@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 from harness.config import Config, apply_overrides, make_config, stable_hash
+from harness.rows import read_rows
 from harness.runs import eval_key, model_dir, model_key
 from harness.scheduler import build, cell_jobs, merge
 from harness.stages import is_done
@@ -62,7 +63,6 @@ class Objective:
 
     def __call__(self, trial) -> float:
         import optuna
-        import pandas as pd
 
         runs, method = Path(self.runs), self.study.method
         params = self.study.suggest(trial)
@@ -83,8 +83,7 @@ class Objective:
             for env, cfg in cfgs.items():
                 edir = progress.build(cfg, method, seed, runs)
                 mdir = model_dir(cfg, method, seed, runs)
-                sr, sr_hard = cell_sr(pd.read_parquet(edir / "episodes.parquet",
-                                                      columns=["eval_seed", "success", "hard"]))
+                sr, sr_hard = cell_sr(read_rows("eval", edir)[["eval_seed", "success", "hard"]])
                 srs.append(sr)
                 cells.append({"env": env, "seed": seed, "sr": sr, "sr_hard": sr_hard,
                               "model": str(mdir), "eval": str(edir),

@@ -65,3 +65,19 @@ def run_python(code: str) -> str:
                          cwd=Path(__file__).parent.parent, timeout=300)
     assert res.returncode == 0, res.stderr
     return res.stdout
+
+
+def seal_results(folder) -> None:
+    """Record a results folder's checksums again after a test rewrote its rows or meta.json (the
+    test plays the harness's writer, ``harness.experiments.run``)."""
+    import hashlib
+    import json
+    from pathlib import Path
+
+    folder = Path(folder)
+    meta = json.loads((folder / "meta.json").read_text())
+    files = [meta["rows"]] + sorted(str(p.relative_to(folder))
+                                    for p in (folder / "strips").glob("*.png"))
+    meta["checksums"] = {f: hashlib.sha256((folder / f).read_bytes()).hexdigest() for f in files
+                         if (folder / f).exists()}
+    (folder / "meta.json").write_text(json.dumps(meta))

@@ -100,6 +100,38 @@ def test_corrupted_shard_is_an_error(ds_path, tmp_path):
         TrajectoryDataset(bad)
 
 
+@pytest.mark.parametrize("edit, match", [
+    ("drop", "content hash does not match"),      # one shard left out, its counts adjusted
+    ("twice", "listed 2 times"),                  # one shard listed twice, another dropped
+    ("rename", "same checksum"),                  # one shard under two names
+    ("episodes", "the shards hold 4"),            # the episode count edited
+    ("rows", "!= the sum of its shards' rows"),   # the row count edited (and the hash kept)
+])
+def test_an_edited_manifest_is_a_damaged_input(ds_path, tmp_path, edit, match):
+    import shutil
+
+    bad = tmp_path / "bad"
+    shutil.copytree(ds_path, bad)
+    m = json.loads((bad / MANIFEST).read_text())
+    first, second = m["shards"][0], m["shards"][1]
+    if edit == "drop":
+        m["shards"] = [first]
+        m["rows"], m["episodes"], m["bytes"] = first["rows"], 2, first["bytes"]
+    elif edit == "twice":
+        m["shards"] = [first, first]
+    elif edit == "rename":
+        shutil.copyfile(bad / first["file"], bad / "shard-copy.arrow")
+        m["shards"] = [first, {**first, "file": "shard-copy.arrow"}]
+    elif edit == "episodes":
+        m["episodes"] = 3
+    else:
+        m["rows"] += second["rows"]
+    (bad / MANIFEST).write_text(json.dumps(m))
+    with pytest.raises(DatasetError, match=match) as e:
+        TrajectoryDataset(bad, verify=False)
+    assert str(bad) in str(e.value) and "\n" not in str(e.value)
+
+
 def test_mismatched_env_and_missing_manifest(ds_path, tmp_path):
     with pytest.raises(DatasetError, match="not rwm/PushT-v0"):
         TrajectoryDataset(ds_path, env_id="rwm/PushT-v0")

@@ -379,12 +379,13 @@ def test_report_on_a_missing_or_damaged_runs_folder_is_one_line(tmp_path):
     (folder / "meta.json").write_text(json.dumps({"schema_version": 1, "experiment": "table1",
                                                   "rows": "episodes.parquet"}))
     line = error_line(harness("report", "--runs", str(tmp_path / "runs")))
-    assert "schema version 1; this report reads version 2" in line
+    assert "schema version 1; this report reads version 3" in line
     fixture = Path(__file__).parent / "fixtures" / "results" / "results" / "table1-smoke"
     (folder / "meta.json").write_text((fixture / "meta.json").read_text())  # a valid meta.json
     (folder / "episodes.parquet").write_bytes(b"PAR1 not really")
     line = error_line(harness("report", "--runs", str(tmp_path / "runs")))
-    assert "episodes.parquet unreadable" in line
+    assert "episodes.parquet does not match the checksum in meta.json" in line
+    assert line.endswith("rerun its experiment or delete the folder")
 
 
 def test_evaluation_verifies_its_dataset_once(tmp_path, smoke_runs, smoke_cfg):

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
-from conftest import run_python
+from conftest import run_python, seal_results
 
 FIXTURES = Path(__file__).parent / "fixtures"
 RUNS = FIXTURES / "results"
@@ -196,6 +196,7 @@ def test_the_ledger_reads_a_method_run_on_its_own(tmp_path):
         rows[keep].to_parquet(out / "episodes.parquet")
         methods = [m for m in meta["methods"] if (m == "gcidm") == (name == "gcidm")]
         (out / "meta.json").write_text(json.dumps({**meta, "methods": methods}))
+        seal_results(out)
     found = results.find(tmp_path)
     primary = results.tracks(found)["pixels"]["table1"]
     assert primary.name == "table1-smoke-main" and "gcidm" not in set(primary.df.method)
@@ -240,6 +241,9 @@ def test_a_results_folder_off_the_schema_is_one_line(tmp_path):
     (folder / "meta.json").write_text(json.dumps(good))
     df = pd.read_parquet(folder / "episodes.parquet").drop(columns=["success", "hard"])
     df.to_parquet(folder / "episodes.parquet")
+    err = results.read(folder).error
+    assert "episodes.parquet does not match the checksum in meta.json" in err
+    seal_results(folder)
     err = results.read(folder).error
     assert err == "episodes.parquet lacks the columns success, hard of its stage"
 
@@ -335,6 +339,7 @@ def _track_runs(root: Path) -> Path:
                              if v["method"] in meta["methods"]}
         df.to_parquet(dst / "episodes.parquet", index=False)
         (dst / "meta.json").write_text(json.dumps({**meta, "preset": preset}))
+        seal_results(dst)
     return root
 
 
@@ -402,6 +407,9 @@ def test_report_survives_a_corrupt_result(tmp_path):
     rep = build(tmp_path / "runs", tmp_path / "out")
     assert "table1" in rep.missing
     assert rep.errors and "table1-quick" in rep.errors[0]
+    assert "does not match the checksum" in rep.index.read_text()
+    seal_results(bad)  # written so by its writer: unreadable, said so
+    rep = build(tmp_path / "runs", tmp_path / "out2")
     assert "unreadable" in rep.index.read_text()
 
 
