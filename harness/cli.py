@@ -415,8 +415,11 @@ def _cluster_options(launcher: str, partition, gpus_per_job, cpus_per_job, mem_g
         given = [n for n, v in (("--partition", partition), ("--gpus-per-job", gpus_per_job),
                                 ("--cpus-per-job", cpus_per_job), ("--mem-gb", mem_gb))
                  if v is not None]
+        given += [n for n, v, default in (("--timeout-min", timeout_min, 240),
+                                          ("--max-jobs", max_jobs, 64)) if v != default]
         if given:
-            where = "slurm" if given[0] == "--partition" else "slurm or submitit-local"
+            where = "slurm" if given[0] in ("--partition", "--max-jobs") else \
+                "slurm or submitit-local"
             raise UsageError(f"{given[0]} applies to --launcher {where}")
         return None
     if partition is not None and launcher != "slurm":

@@ -47,8 +47,9 @@ class ClusterOptions:
     """GPUs of each job (default: 1 on Slurm; on submitit-local 1 when a GPU is visible, else
     0). A training with ``train.devices=k`` needs k."""
     cpus_per_job: int | None = None
-    """CPU cores of each job, also its torch threads (default: 8 on Slurm, 1 on submitit-local,
-    as the local pool's one thread per worker)."""
+    """CPU cores of each job, also the torch threads of its collection, evaluation and probes
+    (default: 8 on Slurm, 1 on submitit-local, as the local pool's one thread per worker); a
+    training uses ``train.threads``, so its weights are those of any other launcher."""
     mem_gb: float | None = None
     """Memory of each job in GB (default: the cluster's)."""
     timeout_min: int = 240

@@ -44,8 +44,10 @@ TRAIN_RUNTIME = ("num_workers", "threads", "val_every", "val_batches", "final_va
                  "accelerator", "strategy", "logger", "devices")
 """``train`` fields left out of model keys as they are: those that do not change the trained
 weights (where the logs go, the strategy, which device type runs it, as an ``auto`` accelerator
-already did) and ``devices``, which is added when it is not 1 (several data-parallel processes
-train on a larger effective batch), so the keys of one-device runs stay what they were."""
+already did), ``devices``, which is added when it is not 1 (several data-parallel processes
+train on a larger effective batch), and ``threads``, added when it is not 1 (the CPU's reductions
+in another order give other weights), so the keys of one-device, one-thread runs stay what they
+were."""
 EVAL_RUNTIME = ("num_envs", "strips", "train_seeds")
 """``eval`` fields that do not change an evaluation's rows (left out of eval keys)."""
 
@@ -122,6 +124,8 @@ def model_key(cfg: AnyConfig, method: str, seed: int) -> dict:
     train = {k: v for k, v in to_dict(cfg.train).items() if k not in TRAIN_RUNTIME}
     if cfg.train.devices != 1:  # data-parallel: devices x batch_size per step
         train["devices"] = cfg.train.devices
+    if max(1, cfg.train.threads) != 1:  # CPU reductions in another order: other weights
+        train["threads"] = cfg.train.threads
     key = {"data": data_key(cfg), "method": method, "model": model,
            spec.section: to_dict(getattr(cfg, spec.section)), "train": {**train, "seed": seed}}
     if spec.trains_on:

@@ -164,8 +164,11 @@ class TrainConfig(Section):
     the whole split (550 batches) cost as much as 500 training steps."""
     num_workers: int = Field(1, ge=0)
     """DataLoader worker processes."""
-    threads: int = Field(0, ge=0)
-    """torch threads for training (0: leave torch's default)."""
+    threads: int = Field(1, ge=0)
+    """torch CPU threads of a training, whatever runs it (``harness train``, ``harness run``'s
+    stage processes, a cluster job), so that a model folder's weights are a function of its key:
+    another thread count changes them bit for bit, so a count other than 1 enters the model key
+    (0 reads as 1; at most this machine's cores)."""
     accelerator: Literal["auto", "cpu", "gpu", "cuda", "mps"] = "auto"
     """Lightning accelerator: ``auto`` (a visible GPU, else the CPU), ``cpu``, ``gpu``/``cuda``
     or ``mps``. Evaluation and probes run on the device the model trained on."""

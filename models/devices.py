@@ -35,7 +35,8 @@ def run_device(run_dir: str | Path) -> torch.device:
 
 def check_devices(t: TrainConfig) -> None:
     """A ConfigError when this machine lacks the devices ``t`` asks for (a GPU accelerator
-    without a visible GPU, more GPUs than are visible, MPS off a Mac)."""
+    without a visible GPU, more GPUs than are visible, MPS off a Mac, more torch threads than
+    cores)."""
     gpus = torch.cuda.device_count() if torch.cuda.is_available() else 0
     acc = t.accelerator
     if acc in ("gpu", "cuda") and gpus == 0:
@@ -46,6 +47,9 @@ def check_devices(t: TrainConfig) -> None:
     if acc in ("gpu", "cuda", "auto") and gpus and t.devices > gpus:
         raise ConfigError(f"train.devices={t.devices}: only {gpus} GPU(s) visible here "
                           "(CUDA_VISIBLE_DEVICES)")
+    cores = os.cpu_count() or 1
+    if t.threads > cores:
+        raise ConfigError(f"train.threads={t.threads} exceeds this machine's {cores} cores")
 
 
 def ddp_rank() -> int:

@@ -106,8 +106,7 @@ def train(method: str, ds, out: Path, *, model: ModelConfig, section: Section,
                                          "trains_on": str(trains_on) if trains_on else None})
     if world > 1 and not ddp_process:
         return _launch_ddp(method, ds, out, section, seed, trains_on, sections)
-    if train.threads > 0:
-        torch.set_num_threads(train.threads)
+    torch.set_num_threads(max(1, train.threads))  # every entry point alike: weights follow keys
     L.seed_everything(seed, workers=True, verbose=False)
     m, t = model, train
     dm = load(spec.data)(ds, frame_skip=m.frame_skip, segment=section.segment,

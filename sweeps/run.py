@@ -166,6 +166,10 @@ def run_sweep(study: str | Study = "default", *, preset: str = DEFAULT_PRESET,
     if other:  # another method's SR is the objective (a plug-in's, say): validated as the study's
         definition.validate()
     overrides = tuple(overrides or ())
+    clash = sorted(definition.varied_keys & {o.split("=", 1)[0].strip() for o in overrides})
+    if clash:  # each trial would set it again, while the study recorded the user's value
+        raise StudyError(f"--set {', '.join(clash)}: the study {definition.name} sweeps it "
+                         "itself; choose another study or leave the override out")
     for e in env_list:  # bad presets and overrides fail here, before any storage is touched
         apply_overrides(make_config(preset, e), list(overrides))
     heartbeat = heartbeat or (HEARTBEAT_S, GRACE_S)

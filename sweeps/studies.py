@@ -236,6 +236,19 @@ class Study:
         return out
 
     # --- the harness's view -----------------------------------------------------------------
+    @property
+    def varied_keys(self) -> set[str]:
+        """The config keys its trials set (a ``--set`` of one would be replaced)."""
+        out = set()
+        for key in self.space:
+            if key == SEED_PARAM:
+                out.add("eval.train_seeds")
+            elif key == LOSS_SET_PARAM:
+                out |= {f"rwm.loss_{t}" for t in ("int", "enc", "consist")}
+            else:
+                out.add(key)
+        return out
+
     def overrides(self, params: dict[str, Any]) -> list[str]:
         """``section.field=value`` overrides of a trial's params (``seed`` is not a config key)."""
         out = []

@@ -73,3 +73,48 @@ def test_a_damaged_part_is_evaluated_again(tmp_path):
     again = pd.read_parquet(folder / "episodes.parquet")
     assert again["success"].equals(first["success"])
     assert again["final_distance"].equals(first["final_distance"])
+
+
+def test_a_training_is_the_same_through_harness_train_and_harness_run(tmp_path):
+    """The weights of a model folder are a function of its key: the in-process command and the
+    stage processes of ``harness run`` train with the same thread count (``train.threads``)."""
+    import torch
+
+    from harness.config import apply_overrides, make_config
+    from harness.runs import model_dir, model_key
+
+    a, b = tmp_path / "a", tmp_path / "b"
+    r = CliRunner().invoke(app, ["train", "--env", "tworoom", "--method", "rwm", "--preset",
+                                 "smoke", "--runs", str(a)])
+    assert r.exit_code == 0, r.output
+    r = CliRunner().invoke(app, ["run", "table1", "--preset", "smoke", "--env", "tworoom",
+                                 "--method", "rwm", "--workers", "1", "--runs", str(b)])
+    assert r.exit_code == 0, r.output
+    cfg = make_config("smoke", "tworoom")
+    (ma,), (mb,) = (list((x / "models").glob("tworoom-rwm-s0-*")) for x in (a, b))
+    assert ma.name == mb.name == model_dir(cfg, "rwm", 0, a).name
+    sa = torch.load(ma / "model.ckpt", weights_only=False)["state_dict"]
+    sb = torch.load(mb / "model.ckpt", weights_only=False)["state_dict"]
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    two = apply_overrides(cfg, ["train.threads=2"])
+    assert model_key(two, "rwm", 0)["train"]["threads"] == 2
+    assert "threads" not in model_key(apply_overrides(cfg, ["train.threads=0"]), "rwm",
+                                      0)["train"]
+
+
+def test_options_and_overrides_that_would_be_ignored_are_refused(tmp_path):
+    runs = str(tmp_path / "runs")
+    for args, why in ((["run", "table1", "--timeout-min", "0"], "--timeout-min applies to "
+                       "--launcher slurm or submitit-local"),
+                      (["run", "table1", "--max-jobs", "3"], "--max-jobs applies to --launcher "
+                       "slurm"),
+                      (["sweep", "--study", "h", "--preset", "smoke", "--set", "plan.h=7"],
+                       "--set plan.h: the study h sweeps it itself"),
+                      (["sweep", "--study", "seeds", "--preset", "smoke", "--set",
+                        "eval.train_seeds=0"], "--set eval.train_seeds: the study seeds"),
+                      (["train", "--env", "tworoom", "--preset", "smoke", "--set",
+                        "train.threads=4096"], "train.threads=4096 exceeds")):
+        r = CliRunner().invoke(app, [*args, "--runs", runs])
+        assert r.exit_code == 2 and why in r.output, (args, r.output)
+        assert "Traceback" not in r.output
+    assert not (tmp_path / "runs" / "datasets").exists()  # refused before any work

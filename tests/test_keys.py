@@ -27,8 +27,9 @@ SHARED = {"model.encoder", "model.latent_dim", "model.cnn_width", "model.latent_
 # (tested with it below)
 TRAIN = {"train.max_steps", "train.epochs", "train.batch_size", "train.lr", "train.weight_decay",
          "train.warmup_frac", "train.grad_clip", "train.precision", "train.val_frac",
-         "train.heldout_frac", "train.devices"}  # not val_every, num_workers, threads,
-# accelerator, strategy, logger (devices: the effective batch; left out when 1, see below)
+         "train.heldout_frac", "train.devices", "train.threads"}  # not val_every,
+# num_workers, accelerator, strategy, logger (devices: the effective batch; threads: the CPU's
+# reduction order; each left out when 1, so the one-device, one-thread keys stay as they were)
 RWM = {"rwm.idm_hidden", "rwm.segment", "rwm.segment_min", "rwm.loss_int", "rwm.loss_enc", "rwm.loss_consist",
        "rwm.lambda_enc", "rwm.lambda_consist", "rwm.consist_stopgrad"}
 LEWM = {"lewm.segment", "lewm.pred_layers", "lewm.pred_heads", "lewm.pred_dim_head",
