@@ -33,6 +33,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from envs import ENV_PACKAGES, POLICY_FIELDS
+from envs.files import ArtifactError
 from envs.libero_scripted import SCRIPT_VERSION
 from harness.config import EXTERNAL, AnyConfig, Config, LiberoConfig, stable_hash, to_dict
 from models.methods import LIBERO_METHODS, METHODS, REFERENCES, model_fields
@@ -205,7 +206,13 @@ def artifact_lock(folder: Path, on_wait: Callable[[str], None] | None = None):
     through ``on_wait`` (default: stderr) and wait. Re-check completion after acquiring it."""
     folder = Path(folder)
     folder.parent.mkdir(parents=True, exist_ok=True)
-    with open(folder.with_name(f".{folder.name}.lock"), "a") as f:
+    lock = folder.with_name(f".{folder.name}.lock")
+    try:
+        handle = open(lock, "a")
+    except (IsADirectoryError, NotADirectoryError, PermissionError) as e:
+        raise ArtifactError(f"{lock}: the lock file of {folder.name} cannot be opened "
+                            f"({e.strerror}); remove it and run the same command again") from None
+    with handle as f:
         try:
             fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:

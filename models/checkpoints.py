@@ -63,6 +63,11 @@ def load_module(run_dir: str | Path, device: str | torch.device = "cpu"):
                                        weights_only=False)
     except ConfigError as e:
         raise CheckpointError(f"{path}: its config is invalid ({e}); {again}") from None
+    except (TypeError, KeyError, RuntimeError, ValueError) as e:
+        # another method's checkpoint, renamed or reshaped weights: not this folder's model
+        why = " ".join(str(e).split())[:200]
+        raise CheckpointError(f"{path}: not a {info['method']} checkpoint that this harness "
+                              f"builds ({type(e).__name__}: {why}); {again}") from None
     return mod.eval()
 
 

@@ -118,3 +118,44 @@ def test_options_and_overrides_that_would_be_ignored_are_refused(tmp_path):
         assert r.exit_code == 2 and why in r.output, (args, r.output)
         assert "Traceback" not in r.output
     assert not (tmp_path / "runs" / "datasets").exists()  # refused before any work
+
+
+def test_a_foreign_or_reshaped_checkpoint_and_a_bad_lock_path_are_one_line(tmp_path):
+    import shutil
+
+    import torch
+
+    runs = tmp_path / "runs"
+    for method in ("rwm", "oracle"):
+        r = CliRunner().invoke(app, ["train", "--env", "tworoom", "--method", method,
+                                     "--preset", "smoke", "--runs", str(runs)])
+        assert r.exit_code == 0, r.output
+    (rwm,) = (runs / "models").glob("tworoom-rwm-s0-*")
+    (oracle,) = (runs / "models").glob("tworoom-oracle-s0-*")
+    good = tmp_path / "good.ckpt"
+    shutil.copyfile(rwm / "model.ckpt", good)
+
+    def ev():
+        return CliRunner().invoke(app, ["eval", "--env", "tworoom", "--method", "rwm",
+                                        "--preset", "smoke", "--runs", str(runs)])
+
+    shutil.copyfile(oracle / "model.ckpt", rwm / "model.ckpt")  # another method's weights
+    r = ev()
+    assert r.exit_code == 2 and "not a rwm checkpoint" in r.output and str(rwm) in r.output
+    ck = torch.load(good, weights_only=False)
+    name = next(k for k in ck["state_dict"] if k.endswith("weight"))
+    ck["state_dict"][name] = ck["state_dict"][name][:1]  # a reshaped weight
+    torch.save(ck, rwm / "model.ckpt")
+    r = ev()
+    assert r.exit_code == 2 and "size mismatch" in r.output and "Traceback" not in r.output
+    shutil.copyfile(good, rwm / "model.ckpt")
+    r = ev()  # the evaluation's folder, then its lock path made a folder
+    assert r.exit_code == 0, r.output
+    (folder,) = [p for p in (runs / "evals").iterdir()
+                 if p.is_dir() and not p.name.startswith(".")]
+    shutil.rmtree(folder)
+    path = folder.with_name(f".{folder.name}.lock")
+    path.unlink(missing_ok=True)
+    path.mkdir()
+    r = ev()
+    assert r.exit_code == 2 and "cannot be opened" in r.output and str(path) in r.output
