@@ -21,7 +21,6 @@ from typer.core import TyperGroup
 from harness.config import (
     DEFAULT_PRESET,
     PRESETS,
-    SECTIONS,
     ConfigError,
     apply_overrides,
     describe,
@@ -216,13 +215,13 @@ def show_config(env: EnvOpt = "pusht", preset: PresetOpt = DEFAULT_PRESET, set_:
 
     cfg = _config(env, preset, set_)
     con = Console()
-    for section in SECTIONS:
+    for section in (k for k in type(cfg).model_fields if k not in ("env", "preset")):
         t = Table(title=f"{section} ({cfg.env}, {cfg.preset})", show_lines=False)
         t.add_column("field")
         t.add_column("value")
         t.add_column("meaning", overflow="fold")
         sub = getattr(cfg, section)
-        for name, doc in describe(section):
+        for name, doc in describe(section, type(cfg)):
             t.add_row(f"{section}.{name}", repr(getattr(sub, name)), doc)
         con.print(t)
 
@@ -235,11 +234,13 @@ def train_cmd(env: EnvOpt, method: MethodOpt = "rwm", preset: PresetOpt = DEFAUL
     """Train a model (collecting its dataset first; resumes an interrupted run; a finished run is
     not retrained)."""
     from envs.files import read_json
+    from harness.config import LIBERO_ENV
     from harness.scheduler import cell_jobs
-    from models.methods import METHODS
+    from models.methods import LIBERO_METHODS, METHODS
 
-    if method not in METHODS:
-        raise UsageError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
+    valid = LIBERO_METHODS if env == LIBERO_ENV else METHODS
+    if method not in valid:
+        raise UsageError(f"unknown method {method!r} for {env}; choose from {', '.join(valid)}")
     _seed_override(seed)
     cfg = _config(env, preset, set_)
     root = _runs(runs)
@@ -274,8 +275,10 @@ def eval_cmd(env: EnvOpt, method: MethodOpt = "rwm", preset: PresetOpt = DEFAULT
         if any(o.split("=", 1)[0].strip() == "eval.policy" for o in overrides):
             raise UsageError("give the policy with --policy, not --set eval.policy")
         method, overrides = "external", overrides + [f"eval.policy={policy}"]
-    _run_experiment("table1", _runs(runs), 0, preset=preset, envs=[env], methods=[method],
-                    references=False, overrides=overrides)
+    from harness.config import LIBERO_ENV
+
+    _run_experiment("table2" if env == LIBERO_ENV else "table1", _runs(runs), 0, preset=preset,
+                    envs=[env], methods=[method], references=False, overrides=overrides)
 
 
 @app.command("methods")

@@ -504,7 +504,7 @@ def stable_hash(obj: Any, n: int = 10) -> str:
     return hashlib.sha256(blob).hexdigest()[:n]
 
 
-def describe(section: str) -> list[tuple[str, str]]:
-    """(field, docstring) of each field of a section."""
+def describe(section: str, cls: type[BaseModel] = Config) -> list[tuple[str, str]]:
+    """(field, docstring) of each field of a section (of the config class ``cls``)."""
     return [(name, " ".join((f.description or "").split()))
-            for name, f in _section_class(section).model_fields.items()]
+            for name, f in _section_class(section, cls).model_fields.items()]

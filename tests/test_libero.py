@@ -305,6 +305,12 @@ def test_cli_run_table2_without_libero_is_one_line(monkeypatch, tmp_path):
         assert res.exit_code == 2 and "unknown key 'eval.nope'" in res.output
         res = CliRunner().invoke(app, ["libero", "--help"])
         assert res.exit_code == 0 and "setup" in res.output
+        res = CliRunner().invoke(app, ["config", "--env", "libero_goal", "--preset", "smoke"])
+        assert res.exit_code == 0 and "model.lambda_delta" in res.output
+        assert "eval.wait_steps" in res.output and "rwm.segment" not in res.output
+        res = CliRunner().invoke(app, ["train", "--env", "libero_goal", "--method", "rwm",
+                                       "--runs", str(tmp_path / "runs")])
+        assert res.exit_code == 2 and "unknown method 'rwm' for libero_goal" in res.output
     finally:
         libero._check.cache_clear()
 
