@@ -20,6 +20,7 @@ from typer.core import TyperGroup
 
 from harness.config import (
     DEFAULT_PRESET,
+    LIBERO_ENV,
     PRESETS,
     ConfigError,
     apply_overrides,
@@ -234,7 +235,6 @@ def train_cmd(env: EnvOpt, method: MethodOpt = "rwm", preset: PresetOpt = DEFAUL
     """Train a model (collecting its dataset first; resumes an interrupted run; a finished run is
     not retrained)."""
     from envs.files import read_json
-    from harness.config import LIBERO_ENV
     from harness.scheduler import cell_jobs
     from models.methods import LIBERO_METHODS, METHODS
 
@@ -275,8 +275,6 @@ def eval_cmd(env: EnvOpt, method: MethodOpt = "rwm", preset: PresetOpt = DEFAULT
         if any(o.split("=", 1)[0].strip() == "eval.policy" for o in overrides):
             raise UsageError("give the policy with --policy, not --set eval.policy")
         method, overrides = "external", overrides + [f"eval.policy={policy}"]
-    from harness.config import LIBERO_ENV
-
     _run_experiment("table2" if env == LIBERO_ENV else "table1", _runs(runs), 0, preset=preset,
                     envs=[env], methods=[method], references=False, overrides=overrides)
 
