@@ -140,30 +140,31 @@ class AnonPeak:
 
 
 def _train_rate(args: tuple) -> dict:
-    """Samples/s of ``steps`` RWM training steps, through Lightning or a plain torch loop, in a
-    fresh process (so peak RSS is this loop's own)."""
+    """Samples/s of ``steps`` training steps of ``method``, through Lightning or a plain torch
+    loop, in a fresh process (so peak RSS is this loop's own)."""
     import resource
 
     import torch
 
-    mode, cfg_dict, runs, steps, threads = args
+    mode, method, cfg_dict, runs, steps, threads = args
     torch.set_num_threads(threads)
     quiet_libraries()
     cfg = from_dict(cfg_dict)
     ds = open_dataset(cfg, Path(runs), verify=False)
-    from models.data import SegmentDataModule
-    from models.lit import RWMModule
+    from models.methods import load, module_class
+    from models.methods import method as method_spec
 
-    m, t = cfg.model, cfg.train
+    spec = method_spec(method)
+    m, t, section = cfg.model, cfg.train, getattr(cfg, spec.section)
     torch.manual_seed(0)
 
-    dm = SegmentDataModule(ds, frame_skip=m.frame_skip, segment=cfg.rwm.segment,
-                           history=m.history, batch_size=t.batch_size, val_frac=t.val_frac,
-                           seed=0, num_workers=t.num_workers, frames=reads_frames("rwm", m))
-    module = RWMModule.for_training(dict(model=to_dict(m), rwm=to_dict(cfg.rwm),
-                                         train=to_dict(t), resolution=ds.resolution,
-                                         action_dim=ds.action_dim, total_steps=steps + 2,
-                                         **encoder_inputs("rwm", m, cfg.env)), dm=dm)
+    dm = load(spec.data)(ds, frame_skip=m.frame_skip, segment=section.segment,
+                         history=m.history, batch_size=t.batch_size, val_frac=t.val_frac,
+                         seed=0, num_workers=t.num_workers, frames=reads_frames(method, m))
+    module = module_class(method).for_training(
+        dict(model=to_dict(m), **{spec.section: to_dict(section)}, train=to_dict(t),
+             resolution=ds.resolution, action_dim=ds.action_dim, total_steps=steps + 2,
+             **encoder_inputs(method, m, cfg.env)), dm=dm)
     warm = 2
     sampler = AnonPeak().__enter__()
     if mode == "lightning":
@@ -195,7 +196,7 @@ def _train_rate(args: tuple) -> dict:
                 batch = next(it)
             with torch.autocast("cpu", dtype=torch.bfloat16,
                                 enabled=t.precision.startswith("bf16")):
-                loss = module.losses(batch).total
+                loss = _total(module.losses(batch))
             opt.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(module.parameters(), t.grad_clip)
@@ -211,10 +212,16 @@ def _train_rate(args: tuple) -> dict:
             "dataset_mb": sum(e["bytes"] for e in ds.manifest["shards"]) / 2**20}
 
 
-def bench_train(cfg, steps: int = 20, threads: int = 1, runs: Path | None = None) -> list[dict]:
-    """Training samples/s of RWM on the dataset of ``cfg`` (collected first if missing) through
-    Lightning and through a plain torch loop of the same model, measured in the same run, and
-    peak memory."""
+def _total(losses):
+    """The loss to minimise from a module's ``losses`` (a dataclass or a dict)."""
+    return losses["total"] if isinstance(losses, dict) else losses.total
+
+
+def bench_train(cfg, steps: int = 20, threads: int = 1, runs: Path | None = None,
+                method: str = "rwm") -> list[dict]:
+    """Training samples/s of ``method`` on the dataset of ``cfg`` (collected first if missing)
+    through Lightning and through a plain torch loop of the same model, measured in the same
+    run, and peak memory."""
     root = runs_root(runs)
     collect(cfg, root)
     env, preset = cfg.env, cfg.preset
@@ -222,13 +229,13 @@ def bench_train(cfg, steps: int = 20, threads: int = 1, runs: Path | None = None
     rows = []
     for mode in ("plain", "lightning"):
         with ProcessPoolExecutor(1, mp_context=ctx) as pool:
-            rows.append(pool.submit(_train_rate, (mode, to_dict(cfg), str(root), steps,
-                                                  threads)).result())
+            rows.append(pool.submit(_train_rate, (mode, method, to_dict(cfg), str(root),
+                                                  steps, threads)).result())
     base = rows[0]["samples_s"]
 
-    obs = (f"{cfg.data.resolution} px" if reads_frames("rwm", cfg.model)
+    obs = (f"{cfg.data.resolution} px" if reads_frames(method, cfg.model)
            else f"{cfg.model.encoder} encoder on the probe state")
-    t = Table(title=f"RWM training throughput ({env}, {preset}: batch {cfg.train.batch_size}, "
+    t = Table(title=f"{method} training throughput ({env}, {preset}: batch {cfg.train.batch_size}, "
                     f"{obs}, {cfg.train.precision}, {threads} thread(s), "
                     f"{cfg.train.num_workers} loader worker(s), dataset "
                     f"{rows[0]['dataset_mb']:.0f} MB)")

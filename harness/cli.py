@@ -539,15 +539,27 @@ def bench_collect(env: Annotated[list[str] | None, typer.Option("--env")] = None
 @bench_app.command("train")
 @guarded
 def bench_train_cmd(env: EnvOpt = "pusht", preset: PresetOpt = DEFAULT_PRESET,
+                    method: Annotated[str, typer.Option(
+                        "--method", help="A method trained from scratch (rwm, lewm, oracle, "
+                        "...; not one that trains on another's run, such as gcidm).")] = "rwm",
                     steps: int = 20, threads: int = 1, set_: SetOpt = None,
                     runs: RunsOpt = None):
     """Training samples/s through Lightning vs a plain torch loop (same model), peak memory."""
     from harness.bench import bench_train
+    from models.methods import METHODS
 
     _positive(steps=steps)
     if threads < 0:
         raise UsageError(f"--threads must be >= 0, got {threads}")
-    bench_train(_config(env, preset, set_), steps=steps, threads=threads, runs=_runs(runs))
+    if method not in METHODS:
+        raise UsageError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
+    spec = METHODS[method]
+    if spec.trains_on:
+        raise UsageError(f"bench train measures methods trained from scratch; {method} trains "
+                         f"on a finished {spec.trains_on} run (its cost: `harness train` and "
+                         f"its summary.json)")
+    bench_train(_config(env, preset, set_), steps=steps, threads=threads, runs=_runs(runs),
+                method=method)
 
 
 def _torch_device(device: str, no_cuda: str):

@@ -262,7 +262,9 @@ def _preset_sections(preset: str, env: str) -> dict[str, dict[str, Any]]:
     if preset == "quick":
         data = dict(episodes=200, episode_steps=200, resolution=64, workers=2)
         # Reacher: the paper's 5e-5 is for 10 epochs of a large dataset; our steps need more.
-        train = dict(max_steps=800, batch_size=64, val_every=200,
+        # fp32: a CPU without AVX512-BF16 or AMX emulates bf16 autocast, 1.7x slower per
+        # step (RWM 1.84 -> 1.06 s, LeWM 1.98 -> 1.17 s at batch 64 on this 2-core machine).
+        train = dict(max_steps=800, batch_size=64, val_every=200, precision="32-true",
                      lr=5e-4 if env != "reacher" else 3e-4)
         if env == "reacher":
             # i.i.d. random torques give the IDM a weak signal: the state oracle reaches 40 %

@@ -31,6 +31,9 @@ def test_paper_preset_is_table4():
     assert cfg.train.lr == 5e-4 and cfg.train.weight_decay == 1e-3
     assert cfg.train.batch_size == 128 and cfg.train.epochs == 10
     assert cfg.train.precision == "bf16-mixed" and cfg.train.grad_clip == 1.0
+    # the CPU presets train in fp32 (bf16 autocast is emulated on a CPU without AVX512-BF16)
+    for env in ("pusht", "tworoom", "cube", "reacher"):
+        assert make_config("quick", env).train.precision == "32-true"
     assert cfg.model.history == 3 and cfg.model.frame_skip == 5
     assert make_config("paper", "reacher").train.lr == 5e-5
     assert cfg.eval.train_seeds == (0, 42, 3072) and cfg.eval.eval_seeds == (0, 1, 42)

@@ -294,6 +294,8 @@ BAD = [  # (command line, what the error line says); the runs folder is appended
     (("bench", "plan", "--repeats", "0"), "--repeats must be >= 1"),
     (("bench", "collect", "--steps", "0"), "--steps must be >= 1"),
     (("bench", "train", "--threads", "-1"), "--threads must be >= 0"),
+    (("bench", "train", "--method", "gcidm"), "gcidm trains on a finished lewm run"),
+    (("bench", "train", "--method", "nope"), "unknown method 'nope'"),
     (("bench", "collect", "--env", "mars"), "unknown env 'mars'"),
     (("bench", "collect", "--resolution", "8"), "--resolution must be >= 16"),
     (("bench", "plan", "--env", "mars"), "unknown env 'mars'"),

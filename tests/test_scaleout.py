@@ -163,6 +163,18 @@ def test_bench_gpu_on_the_cpu_at_the_smoke_size(tmp_path):
     assert not list((tmp_path / "bench").glob("gpu*.json"))
 
 
+def test_bench_train_measures_any_method_trained_from_scratch(tmp_path, capsys):
+    """``harness bench train --method lewm``: LeWM's own module and losses, through both loops
+    (its losses are a dict, RWM's a dataclass), with the method named in the table."""
+    from harness.bench import bench_train
+    from harness.config import make_config
+
+    rows = bench_train(make_config("smoke", "tworoom"), steps=2, runs=tmp_path, method="lewm")
+    assert [r["mode"] for r in rows] == ["plain", "lightning"]
+    assert all(r["step_s"] > 0 and r["anon_main_mb"] > 0 for r in rows)
+    assert "lewm training throughput (tworoom, smoke" in capsys.readouterr().out
+
+
 def test_evaluation_runs_on_the_device_the_model_trained_on(tmp_path, monkeypatch):
     """``run_device``: a model trained on a GPU is evaluated (and probed) on this machine's GPU
     when it has one, on the CPU otherwise; a CPU-trained model on the CPU."""
