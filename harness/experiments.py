@@ -48,7 +48,7 @@ from harness.config import (
     make_config,
     to_dict,
 )
-from harness.rows import read_rows
+from harness.rows import image, read_rows
 from harness.runs import dataset_dir, model_dir, suffixed
 from harness.scheduler import Job, cell_jobs, merge, run_jobs
 from harness.stages import is_done
@@ -401,13 +401,15 @@ def run(p: Plan, runs: Path, workers: int = 2, cluster=None) -> Path:
             for key in tag_keys:  # the setting each tag varies, as a column (loss_int, h, ...)
                 df[key.split(".", 1)[1]] = _get(c.cfg, key)
             frames.append(df)
-        strip = c.folder / ("decode.png" if p.spec.stage == "probe" else "strip.png")
-        if strip.exists():
+        done = is_done(p.spec.stage, c.folder)
+        strip = done and image(c.folder, "decode.png" if p.spec.stage == "probe"
+                               else "strip.png")  # checked against its checksum
+        if strip:
             entry["strip"] = f"strips/{c.id}.png"
             (p.out / "strips").mkdir(exist_ok=True)
             shutil.copyfile(strip, p.out / entry["strip"])
-        fails = c.folder / "failures.png"
-        if p.spec.stage == "eval" and fails.exists():  # typical failures: start, end, goal
+        fails = done and p.spec.stage == "eval" and image(c.folder, "failures.png")
+        if fails:  # typical failures: start, end, goal
             entry["failure_strip"] = f"strips/{c.id}-failures.png"
             (p.out / "strips").mkdir(exist_ok=True)
             shutil.copyfile(fails, p.out / entry["failure_strip"])

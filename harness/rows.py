@@ -16,6 +16,7 @@ from envs.files import (
     read_json,
     read_parquet,
     sha256_file,
+    verify,
     write_json,
     write_parquet,
 )
@@ -24,11 +25,35 @@ ROWS = {"eval": "episodes.parquet", "probe": "probes.parquet"}
 """The rows file of an evaluation and of a probe folder."""
 
 
+IMAGES = ("strip.png", "failures.png", "decode.png")
+"""The images a stage folder may hold, which the results gatherer copies into the report."""
+
+
 def finish_rows(folder: Path, kind: str, df, **status) -> None:
     """Write a stage's rows and then its done status with their checksum (what
-    :func:`read_rows` checks)."""
-    sha = write_parquet(df, Path(folder) / ROWS[kind])
-    write_json(Path(folder) / "status.json", {"state": "done", **status, "sha256": sha})
+    :func:`read_rows` checks) and those of the folder's images (what :func:`image` checks)."""
+    folder = Path(folder)
+    sha = write_parquet(df, folder / ROWS[kind])
+    images = {n: sha256_file(folder / n) for n in IMAGES if (folder / n).is_file()}
+    write_json(folder / "status.json", {"state": "done", **status, "sha256": sha,
+                                        "images": images})
+
+
+def image(folder: Path, name: str) -> Path | None:
+    """A finished stage folder's image ``name``, verified against the checksum its stage
+    recorded (a mismatch, or a recorded image gone, is one line); None when the stage drew
+    none. Folders finished before image checksums were recorded are taken as they are."""
+    folder = Path(folder)
+    status = read_json(folder / "status.json", {}) or {}
+    recorded = status.get("images")
+    path = folder / name
+    if not isinstance(recorded, dict):  # an older harness's folder
+        return path if path.is_file() else None
+    if name not in recorded:
+        return None
+    verify(path, recorded[name], f"delete {folder} and run the same command again to build "
+                                 "it anew")
+    return path
 
 
 def read_rows(kind: str, folder: Path):

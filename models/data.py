@@ -144,7 +144,9 @@ class SegmentDataModule(L.LightningDataModule):
             anchors = anchors[~np.isin(ds.episode[anchors], self.heldout_episodes)]
         rng = np.random.default_rng(seed)
         perm = rng.permutation(len(anchors))
-        n_val = max(1, int(round(len(perm) * val_frac)))
+        # rows on both sides whatever val_frac (a split with no training segment trained on
+        # nothing and logged NaN metrics), as Dataset.episode_split
+        n_val = min(max(1, int(round(len(perm) * val_frac))), len(perm) - 1)
         self.val_anchors = np.sort(anchors[perm[:n_val]])
         self.train_anchors = np.sort(anchors[perm[n_val:]])
         # fitted on the training split's rows only

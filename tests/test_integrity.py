@@ -57,6 +57,24 @@ def test_damaged_rows_are_one_line_and_missing_rows_are_rebuilt(tmp_path):
     assert "Traceback" not in r.output
 
 
+def test_a_cells_images_are_checked_before_the_report_copies_them(tmp_path):
+    """An evaluation cell's strip is recorded with its rows; one modified after the cell
+    finished is one line when the results are gathered, not a picture the report shows."""
+    runs = tmp_path / "runs"
+    assert _eval(runs).exit_code == 0
+    (folder,) = [p for p in (runs / "evals").iterdir() if p.is_dir()]
+    status = json.loads((folder / "status.json").read_text())
+    assert "strip.png" in status["images"] and len(status["images"]["strip.png"]) == 64
+    _flip(folder / "strip.png", 0.9)
+    r = _eval(runs)
+    assert r.exit_code == 2 and "Traceback" not in r.output
+    line = r.output.strip().splitlines()[-1]
+    assert str(folder / "strip.png") in line and "does not match the checksum" in line
+    (folder / "strip.png").unlink()  # recorded, then gone: one line as well
+    r = _eval(runs)
+    assert r.exit_code == 2 and "strip.png" in r.output.strip().splitlines()[-1]
+
+
 def test_a_damaged_part_is_evaluated_again(tmp_path):
     """An interrupted evaluation's part that no longer matches its checksum is not reused."""
     runs = tmp_path / "runs"

@@ -451,3 +451,35 @@ def test_large_images_are_embedded_downscaled(tmp_path):
     uri = html.data_uri(p)
     im = Image.open(io.BytesIO(base64.b64decode(uri.split(",", 1)[1])))
     assert im.width == html.EMBED_MAX_WIDTH and im.height == 210
+
+
+def test_report_reads_a_read_only_runs_folder(tmp_path):
+    """``harness report --runs R --out O`` with R read-only (a shared or archived folder): it
+    writes nothing under R (checked file by file, also where root ignores the permissions)."""
+    import os
+    import shutil
+    import stat
+
+    from typer.testing import CliRunner
+
+    from harness.cli import app
+
+    runs = tmp_path / "runs"
+    shutil.copytree(RUNS, runs)
+
+    def snapshot():
+        return {p: (p.stat().st_size, p.stat().st_mtime_ns) for p in runs.rglob("*")}
+
+    before = snapshot()
+    paths = sorted(before, key=lambda p: len(p.parts), reverse=True) + [runs]
+    for p in paths:
+        p.chmod(0o555 if p.is_dir() else 0o444)
+    try:
+        r = CliRunner().invoke(app, ["report", "--runs", str(runs), "--out", str(tmp_path / "o")])
+        assert r.exit_code == 0, r.output
+        assert (tmp_path / "o" / "index.html").is_file()
+        assert snapshot() == before
+    finally:
+        for p in [runs, *sorted(before, key=lambda p: len(p.parts))]:
+            p.chmod(p.stat().st_mode | stat.S_IWUSR | (stat.S_IXUSR if p.is_dir() else 0))
+    assert os.access(runs, os.W_OK)

@@ -174,6 +174,23 @@ def test_validation_reads_a_fixed_subset_then_the_whole_split(smoke_dataset):
     assert whole.final_val_set is whole.val_set
 
 
+@pytest.mark.parametrize("val_frac", [0.001, 0.999])
+def test_a_validation_split_leaves_segments_on_both_sides(smoke_dataset, val_frac):
+    """``train.val_frac`` near 0 or 1 keeps at least one segment in each split, disjoint (at
+    0.999 every segment but one went to validation; at 1 - 1/n all of them did before, and the
+    training logged NaN)."""
+    from models.data import SegmentDataModule
+
+    ds = smoke_dataset("tworoom")
+    dm = SegmentDataModule(ds, frame_skip=5, segment=3, history=3, batch_size=4, seed=0,
+                           val_frac=val_frac, frames=False)
+    n = len(dm.view.anchors)
+    assert len(dm.train_anchors) >= 1 and len(dm.val_anchors) >= 1
+    assert len(dm.train_anchors) + len(dm.val_anchors) == n
+    assert not set(dm.train_anchors) & set(dm.val_anchors)
+    assert dm.train_batches >= 1 and np.isfinite(dm.mean).all() and np.isfinite(dm.std).all()
+
+
 def test_which_methods_read_frames():
     """The state oracle trains without reading a frame (its DataModule loads none)."""
     from models.config import ModelConfig
