@@ -39,6 +39,9 @@ class LiberoDataConfig(Section):
     """Agent-view image side in pixels."""
     render_every: int = Field(5, ge=1)
     """Render an image every this many env steps (the model's frame skip must be a multiple)."""
+    render: bool = True
+    """False: no image is drawn or stored (the state variant, ``model.encoder=mlp``); the
+    manifest says ``"frames": false``."""
     noise: float = Field(0.1, ge=0)
     """AR(1) noise std on the scripted translation actions (action units)."""
     init_split: int = Field(25, ge=1, le=50)
@@ -69,7 +72,7 @@ def _collect_task(args) -> dict:
         rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, task, a]))
         ep = demo_episode(env, pol, rng, init=int(rng.integers(cfg.init_split)),
                           max_steps=cfg.max_steps, after=cfg.after_success,
-                          render_every=cfg.render_every)
+                          render_every=cfg.render_every if cfg.render else 0)
         if ep is None:
             continue
         ep["episode"][:] = task * 1000 + a
@@ -105,19 +108,23 @@ def _task_done(path: Path) -> dict | None:
 
 def demo_episode(env: LiberoGoal, policy: LiberoScripted, rng, *, init: int, max_steps: int,
                  after: int, render_every: int) -> dict | None:
-    """One scripted episode from init state ``init``; its rows if the checker succeeded."""
+    """One scripted episode from init state ``init``; its rows if the checker succeeded
+    (``render_every=0``: without images)."""
     obs, _ = env.reset(options={"init": init})
     policy.reset(env, rng)
     cols: dict[str, list] = {k: [] for k in ("pixels", "action", "proprio", "state",
                                              "probe_state")}
+    if not render_every:
+        del cols["pixels"]
     blank = np.zeros_like(obs["pixels"])
     first = None
     t = 0
     while True:
         stop = t >= max_steps or (first is not None and t >= first + after)
         action = env.noop_action() if stop else np.asarray(policy(env, rng), np.float32)
-        cols["pixels"].append(obs["pixels"] if t == 0 else
-                              env.render() if t % render_every == 0 else blank)
+        if render_every:
+            cols["pixels"].append(obs["pixels"] if t == 0 else
+                                  env.render() if t % render_every == 0 else blank)
         cols["proprio"].append(env.proprio())
         cols["state"].append(env.get_state().copy())
         cols["probe_state"].append(env.probe_state())
@@ -186,6 +193,7 @@ def collect_demos(cfg: LiberoDataConfig, out: str | Path, *, progress=None) -> P
     manifest = {
         "schema_version": SCHEMA_VERSION, "env": "libero_goal", "env_id": "rwm/LiberoGoal-v0",
         "resolution": cfg.resolution, "render_every": cfg.render_every, "env_kwargs": {},
+        "frames": cfg.render,
         "policy": LiberoScripted.name, "policy_kwargs": {"noise": cfg.noise},
         "seed": cfg.seed, "episodes": sum(f["succeeded"] for f in facts),
         "episode_steps": max((max(f["lengths"]) for f in facts if f["lengths"]), default=0),

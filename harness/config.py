@@ -34,7 +34,7 @@ from models.config import (
     TrainConfig,
     check_logger,
 )
-from models.methods import METHODS, SECTION_CLASSES
+from models.methods import LIBERO_METHODS, METHODS, SECTION_CLASSES
 from probes.config import ProbeConfig
 
 __all__ = ["ConfigError", "Config", "EvalConfig", "LiberoConfig", "LiberoEvalConfig", "PRESETS", "DEFAULT_PRESET", "SECTIONS",
@@ -151,7 +151,7 @@ SECTIONS: tuple[str, ...] = tuple(k for k in Config.model_fields if k not in ("e
 # --- LIBERO-Goal (Table 2) ------------------------------------------------------------------------
 LIBERO_ENV = "libero_goal"
 """The task-conditioned env of Table 2 (``envs.TASK_ENVS``): its config is :class:`LiberoConfig`."""
-LiberoPreset = Literal["smoke", "quick", "paper"]
+LiberoPreset = Literal["smoke", "quick", "paper", "state", "state_smoke"]
 LIBERO_PRESETS: tuple[str, ...] = typing.get_args(LiberoPreset)
 
 
@@ -214,22 +214,34 @@ AnyConfig = Config | LiberoConfig
 
 def _libero_sections(preset: str) -> dict[str, dict[str, Any]]:
     """Table 2's presets (the data, model, training and evaluation of LIBERO-Goal)."""
-    if preset == "smoke":  # tests: one task, seconds of training, one short episode
-        return {"data": dict(tasks=(8,), attempts_per_task=2, demos_per_task=2, max_steps=200,
-                             resolution=32, workers=1),
-                "model": dict(latent_dim=8, cnn_width=8, proprio_hidden=8, task_dim=4,
-                              idm_hidden=32, segment=2),
-                "train": dict(max_steps=6, batch_size=8, val_every=6, lr=1e-3,
-                              precision="32-true", warmup_frac=0.1, num_workers=0),
-                "eval": dict(episodes=1, max_steps=20, wait_steps=2, train_seeds=(0,),
-                             tasks=(8,))}
+    if preset in ("smoke", "state_smoke"):  # tests: one task, seconds of training, one episode
+        out = {"data": dict(tasks=(8,), attempts_per_task=2, demos_per_task=2, max_steps=200,
+                            resolution=32, workers=1),
+               "model": dict(latent_dim=8, cnn_width=8, proprio_hidden=8, task_dim=4,
+                             idm_hidden=32, segment=2),
+               "train": dict(max_steps=6, batch_size=8, val_every=6, lr=1e-3,
+                             precision="32-true", warmup_frac=0.1, num_workers=0),
+               "eval": dict(episodes=1, max_steps=20, wait_steps=2, train_seeds=(0,),
+                            tasks=(8,))}
+        if preset == "state_smoke":
+            out["data"].update(render=False)
+            out["model"].update(encoder="mlp", mlp_hidden=16)
+        return out
     if preset == "quick":  # 2 CPU cores, about an hour
+        # fp32: bf16 autocast is emulated on a CPU without AVX512-BF16 (Table 1's quick preset)
         return {"data": dict(attempts_per_task=10, demos_per_task=8, max_steps=350,
                              resolution=64, workers=2),
                 "model": dict(latent_dim=64, cnn_width=16),
                 "train": dict(max_steps=1000, batch_size=48, val_every=500, lr=5e-4,
-                              num_workers=0),
+                              precision="32-true", num_workers=0),
                 "eval": dict(episodes=5, max_steps=300, train_seeds=(0,))}
+    if preset == "state":  # the state variant: qpos through an MLP, no frame drawn; 2 CPU cores
+        return {"data": dict(attempts_per_task=80, demos_per_task=50, max_steps=350,
+                             render=False, workers=2),
+                "model": dict(encoder="mlp", latent_dim=64, mlp_hidden=256, mlp_layers=2),
+                "train": dict(max_steps=3000, batch_size=128, val_every=1000, lr=5e-4,
+                              precision="32-true", num_workers=0),
+                "eval": dict(episodes=10, max_steps=300, train_seeds=PAPER_TRAIN_SEEDS)}
     if preset == "paper":  # GPUs: ViT-Small, 50 episodes x 600 steps per task, 3 training seeds
         return {"data": dict(attempts_per_task=100, demos_per_task=50, max_steps=600,
                              resolution=224, workers=8),
@@ -423,6 +435,11 @@ def check_cell(cfg: AnyConfig, method: str, final: str) -> None:
             raise ConfigError(f"{LIBERO_ENV} has no {final} stage (Table 2 collects, trains "
                               "and evaluates)")
         check_logger(cfg.train.logger)
+        if (method in LIBERO_METHODS and final != "collect" and not cfg.data.render
+                and cfg.model.encoder != "mlp"):
+            raise ConfigError(f"{method} with model.encoder={cfg.model.encoder} reads frames, "
+                              "but data.render=false collects none; set model.encoder=mlp "
+                              "(the state variant) or data.render=true")
         return
     d = cfg.data
     fs = cfg.model.frame_skip

@@ -64,8 +64,9 @@ class _Actor:
             self.script.reset(env, rng)
 
     def __call__(self, env: LiberoGoal, task: int, rng: np.random.Generator) -> np.ndarray:
-        if self.policy is not None:
-            return self.policy(env.render(), env.proprio(), task)
+        if self.policy is not None:  # the state variant reads the state, not a frame
+            obs = env.render() if self.policy.m.reads_frames else env.probe_state()
+            return self.policy(obs, env.proprio(), task)
         if self.method == "random":
             return rng.uniform(-1.0, 1.0, (1, 7)).astype(np.float32)
         if self.method == "noop":

@@ -98,6 +98,8 @@ def data_key(cfg: AnyConfig) -> dict:
     if isinstance(cfg, LiberoConfig):
         d = to_dict(cfg.data)
         d.pop("workers")
+        if d.get("render", True):  # demonstrations with frames keep the keys they had
+            d.pop("render", None)
         return {"env": cfg.env, "data": d, "schema": 1, "script": SCRIPT_VERSION}
     d = to_dict(cfg.data)
     d.pop("workers")
@@ -118,7 +120,11 @@ def model_key(cfg: AnyConfig, method: str, seed: int) -> dict:
     fields that change the weights, the seed, and the key of the model it trains on."""
     if isinstance(cfg, LiberoConfig):  # "trainer": trained by models.train since it has one
         train = {k: v for k, v in to_dict(cfg.train).items() if k not in TRAIN_RUNTIME}
-        return {"data": data_key(cfg), "method": method, "model": to_dict(cfg.model),
+        model = to_dict(cfg.model)
+        if model["encoder"] != "mlp":  # the pixel models keep the keys they had
+            for k in ("mlp_hidden", "mlp_layers"):
+                model.pop(k)
+        return {"data": data_key(cfg), "method": method, "model": model,
                 "train": {**train, "seed": seed}, "trainer": 2}
     spec = spec_of(method)
     model = model_fields(method, to_dict(cfg.model))

@@ -226,9 +226,16 @@ def check_logger(name: str) -> None:
 class LiberoModelConfig(Section):
     """The LIBERO-Goal models: fused encoder, task conditioning, IDM and delta predictor."""
 
-    encoder: Literal["cnn", "vit_small"] = "cnn"
-    """Visual encoder: ``cnn`` (the 4-layer GroupNorm CNN) or ``vit_small`` (ViT-Small/14, 384-d,
-    12 blocks, 6 heads: the paper's LIBERO encoder; resolution a multiple of 14)."""
+    encoder: Literal["cnn", "vit_small", "mlp"] = "cnn"
+    """Observation encoder: ``cnn`` (the 4-layer GroupNorm CNN) or ``vit_small`` (ViT-Small/14,
+    384-d, 12 blocks, 6 heads: the paper's LIBERO encoder; resolution a multiple of 14) on the
+    agent-view image, or ``mlp`` on the simulator's state (the state variant: qpos, i.e. the
+    robot's joints and every object's pose, the drawers' and the knob's joints; no frame is
+    read)."""
+    mlp_hidden: int = Field(256, ge=1)
+    """``encoder=mlp``: width of its hidden layers."""
+    mlp_layers: int = Field(2, ge=1)
+    """``encoder=mlp``: number of its hidden layers."""
     latent_dim: int = Field(64, ge=2)
     """Dimension of the fused latent z."""
     cnn_width: int = Field(16, ge=4)

@@ -34,7 +34,7 @@ from envs.config import parse
 from envs.libero_demos import episode_tasks
 from models.config import LiberoModelConfig, TrainConfig
 from models.data import SegmentDataModule, SegmentSet
-from models.encoders import CNNEncoder, LatentNorm, ViTEncoder
+from models.encoders import CNNEncoder, LatentNorm, StateMLP, ViTEncoder
 from models.lit import adamw_warmup_cosine
 from models.methods import LIBERO_METHODS
 from models.rwm import idm_windows, rwm_losses
@@ -44,26 +44,34 @@ METHODS = tuple(LIBERO_METHODS)
 
 
 # --- modules ------------------------------------------------------------------------------------
-def backbone(cfg: LiberoModelConfig, resolution: int) -> nn.Module:
+def backbone(cfg: LiberoModelConfig, resolution: int, probe_dim: int = 0) -> nn.Module:
     if cfg.encoder == "cnn":
         return CNNEncoder(resolution, cfg.latent_dim, cfg.cnn_width)
+    if cfg.encoder == "mlp":  # the state variant: qpos, standardised on the training rows
+        if probe_dim < 1:
+            raise ValueError("model.encoder=mlp needs the dataset's probe-state size")
+        return StateMLP(probe_dim, (), cfg.latent_dim, cfg.mlp_hidden, cfg.mlp_layers)
     return ViTEncoder(resolution, cfg.latent_dim, patch=14, dim=384, depth=12, heads=6, mlp=1536)
 
 
 class FusedEncoder(nn.Module):
-    """uint8 images (..., H, W, 3) and standardised proprio (..., P) -> z (..., D)."""
+    """Observations (uint8 images (..., H, W, 3), or states (..., S) for ``encoder=mlp``) and
+    standardised proprio (..., P) -> z (..., D)."""
 
-    def __init__(self, cfg: LiberoModelConfig, resolution: int, proprio_dim: int):
+    def __init__(self, cfg: LiberoModelConfig, resolution: int, proprio_dim: int,
+                 probe_dim: int = 0):
         super().__init__()
-        self.visual = backbone(cfg, resolution)
+        self.obs_dims = 1 if cfg.encoder == "mlp" else 3  # trailing dims of one observation
+        self.visual = backbone(cfg, resolution, probe_dim)
         self.proprio = nn.Sequential(nn.Linear(proprio_dim, cfg.proprio_hidden), nn.SiLU(),
                                      nn.Linear(cfg.proprio_hidden, cfg.proprio_hidden))
         self.fuse = nn.Linear(cfg.latent_dim + cfg.proprio_hidden, cfg.latent_dim)
         self.norm = LatentNorm("batchnorm", cfg.latent_dim)
 
-    def forward(self, images: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
-        lead = images.shape[:-3]
-        v = self.visual(images.reshape(-1, *images.shape[-3:]))  # (N, D)
+    def forward(self, obs: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
+        d = self.obs_dims
+        lead = obs.shape[:-d]
+        v = self.visual(obs.reshape(-1, *obs.shape[-d:]))  # (N, D)
         p = self.proprio(proprio.reshape(-1, proprio.shape[-1]).float())  # (N, Hp)
         z = self.fuse(torch.cat([v.float(), p.float()], -1))
         return self.norm(z).reshape(*lead, -1)
@@ -87,7 +95,7 @@ class LiberoBase(L.LightningModule):
     method = ""
 
     def __init__(self, model: dict, train: dict, *, resolution: int, action_dim: int,
-                 proprio_dim: int, total_steps: int):
+                 proprio_dim: int, total_steps: int, probe_dim: int = 0):
         # the arguments are those ``models.train`` passes every method (its config sections as
         # plain dicts), so a checkpoint rebuilds the module alone
         super().__init__()
@@ -96,7 +104,8 @@ class LiberoBase(L.LightningModule):
         self.tcfg = parse(TrainConfig, train, "train")
         self.resolution, self.action_dim, self.total_steps = resolution, action_dim, total_steps
         self.block = self.cfg.frame_skip * action_dim
-        self.encoder = FusedEncoder(self.cfg, resolution, proprio_dim)
+        self.encoder = FusedEncoder(self.cfg, resolution, proprio_dim, probe_dim)
+        self.reads_frames = self.cfg.encoder != "mlp"
         self.task_emb = nn.Embedding(self.cfg.n_tasks, self.cfg.task_dim)
         for name, dim in (("action_mean", action_dim), ("proprio_mean", proprio_dim)):
             self.register_buffer(name, torch.zeros(dim))
@@ -114,14 +123,21 @@ class LiberoBase(L.LightningModule):
     def for_training(cls, kwargs: dict, trains_on=None, dm=None):
         """The module ``models.train`` trains: its proprioception size and statistics from the
         demonstrations of ``dm`` (a :class:`LiberoDataModule`)."""
-        module = cls(**kwargs, proprio_dim=dm.ds.proprio.shape[1])
+        module = cls(**kwargs, proprio_dim=dm.ds.proprio.shape[1],
+                     probe_dim=dm.ds.probe_state.shape[1])
         module.set_stats(dm.proprio_stats())
+        if not module.reads_frames:  # the state encoder's standardisation: training rows
+            module.encoder.visual.features.fit(dm.ds.probe_state[dm.train_rows()])
         return module
 
-    def encode(self, frames: torch.Tensor, proprio_raw: torch.Tensor) -> torch.Tensor:
-        """Raw proprio (standardised here) and uint8 frames -> z."""
+    def encode(self, obs: torch.Tensor, proprio_raw: torch.Tensor) -> torch.Tensor:
+        """Raw proprio (standardised here) and uint8 frames (or raw states) -> z."""
         p = (proprio_raw.float() - self.proprio_mean) / self.proprio_std
-        return self.encoder(frames, p)
+        return self.encoder(obs, p)
+
+    def observations(self, batch) -> torch.Tensor:
+        """What the encoder reads of a batch: its frames, or its states (``encoder=mlp``)."""
+        return batch["frames"] if self.reads_frames else batch["probe"]
 
     def unstandardise_blocks(self, blocks: torch.Tensor) -> torch.Tensor:
         """(..., fs*A) standardised -> (..., fs, A) raw actions."""
@@ -180,7 +196,7 @@ class RWMLiberoModule(LiberoBase):
 
     def losses(self, batch):
         c, k = self.cfg, self.cfg.history
-        z = self.encode(batch["frames"], batch["proprio"])  # (B, k-1+L+1, D)
+        z = self.encode(self.observations(batch), batch["proprio"])  # (B, k-1+L+1, D)
         temb = self.task_emb(batch["task"])  # (B, E)
         r = rwm_losses(z, batch["actions"], self._idm(temb), history=k,
                        lambda_enc=c.lambda_enc, lambda_consist=c.lambda_consist)
@@ -212,7 +228,7 @@ class BCModule(LiberoBase):
 
     def losses(self, batch):
         k = self.cfg.history
-        z = self.encode(batch["frames"], batch["proprio"])
+        z = self.encode(self.observations(batch), batch["proprio"])
         temb = self.task_emb(batch["task"])
         hist, _ = idm_windows(z, k)  # (B, L, k, D)
         e = temb[:, None].expand(hist.shape[0], hist.shape[1], -1)
@@ -252,10 +268,13 @@ class LiberoDataModule(SegmentDataModule):
 
     set_class = LiberoSegments
 
+    def train_rows(self) -> np.ndarray:
+        """The training split's anchor rows (an episode's last row excluded)."""
+        return self.train_anchors[~self.ds.last[self.train_anchors]]
+
     def proprio_stats(self) -> dict[str, np.ndarray]:
         """Mean and std of the proprioception on the training split's rows."""
-        rows = self.train_anchors[~self.ds.last[self.train_anchors]]
-        p = self.ds.proprio[rows]
+        p = self.ds.proprio[self.train_rows()]
         return {"proprio_mean": p.mean(0), "proprio_std": p.std(0) + 1e-6}
 
 
@@ -272,9 +291,10 @@ class LiberoPolicy:
         self.hist = []
 
     @torch.no_grad()
-    def __call__(self, pixels: np.ndarray, proprio: np.ndarray, task: int) -> np.ndarray:
-        """pixels (H, W, 3), proprio (P,) -> (h, A) raw actions."""
-        z = self.m.encode(torch.from_numpy(np.ascontiguousarray(pixels))[None].to(self.device),
+    def __call__(self, obs: np.ndarray, proprio: np.ndarray, task: int) -> np.ndarray:
+        """obs (pixels (H, W, 3), or the state (S,) for ``encoder=mlp``), proprio (P,) -> (h, A)
+        raw actions."""
+        z = self.m.encode(torch.from_numpy(np.ascontiguousarray(obs))[None].to(self.device),
                           torch.from_numpy(np.asarray(proprio, np.float32))[None]
                           .to(self.device))[0]
         k = self.m.cfg.history

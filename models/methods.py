@@ -118,8 +118,8 @@ def learned(name: str) -> bool:
 def reads_frames(name: str, model) -> bool:
     """Whether the method, with the ``model`` section ``model``, reads frames (a pixel
     encoder), rather than probe states (a state encoder, the state oracles)."""
-    if name in LIBERO_METHODS:
-        return True
+    if name in LIBERO_METHODS:  # the state variant of Table 2 reads LIBERO's qpos
+        return model.encoder != "mlp"
     return "encoder" not in method(name).ignores and model.encoder in PIXEL_ENCODERS
 
 

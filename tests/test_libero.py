@@ -180,8 +180,49 @@ def test_presets_and_overrides():
                      ("noequals", "expected section.field=value")):
         with pytest.raises(ConfigError, match=msg):
             apply_overrides(quick, [bad])
-    with pytest.raises(ConfigError, match="unknown preset 'state' for libero_goal"):
-        make_config("state", "libero_goal")
+    with pytest.raises(ConfigError, match="unknown preset 'huge' for libero_goal"):
+        make_config("huge", "libero_goal")
+    state = make_config("state", "libero_goal")  # the state variant: no frame drawn or read
+    assert state.model.encoder == "mlp" and not state.data.render
+    assert state.data.demos_per_task == 50 and state.eval.train_seeds == (0, 42, 3072)
+    assert state.train.precision == quick.train.precision == "32-true"
+
+
+def test_the_state_variant_reads_states_not_frames():
+    """``model.encoder=mlp``: the fused encoder reads the simulator's qpos (standardised on the
+    training rows), the batches and the acting carry no frame; a pixel encoder on render-free
+    demonstrations is refused before any work starts."""
+    import torch
+
+    from envs.config import ConfigError
+    from harness.config import apply_overrides, check_cell, make_config
+    from models.libero import MODULES, LiberoPolicy
+    from models.methods import reads_frames
+
+    torch.manual_seed(0)
+    S = 41  # LIBERO-Goal's qpos
+    cfg = _model_cfg(encoder="mlp", mlp_hidden=16)
+    assert not reads_frames("rwm_libero", cfg) and reads_frames("rwm_libero", _model_cfg())
+    for method in ("rwm_libero", "bc_libero"):
+        m = MODULES[method](**_kwargs(cfg), probe_dim=S)
+        assert not m.reads_frames
+        F = K - 1 + L + 1
+        batch = {"probe": torch.randn(B, F, S), "proprio": torch.randn(B, F, P),
+                 "actions": torch.randn(B, L, 5 * A), "task": torch.randint(0, 10, (B,))}
+        out = m.losses(batch)  # no "frames" in the batch
+        assert torch.isfinite(out["loss"])
+        out["loss"].backward()
+        assert m.encoder.visual.net[0].weight.grad is not None
+        m.eval()
+        pol = LiberoPolicy(m, h=5)
+        acts = pol(np.zeros(S, np.float64), np.zeros(P, np.float32), task=1)
+        assert acts.shape == (5, A) and np.isfinite(acts).all()
+    with pytest.raises(ValueError, match="probe-state size"):
+        MODULES["rwm_libero"](**_kwargs(cfg))
+    pixels_on_states = apply_overrides(make_config("state", "libero_goal"), ["model.encoder=cnn"])
+    with pytest.raises(ConfigError, match="data.render=false collects none"):
+        check_cell(pixels_on_states, "rwm_libero", "train")
+    check_cell(pixels_on_states, "random", "eval")  # a reference row reads no frame either
 
 
 def test_keys_change_only_what_they_should(tmp_path):
@@ -202,6 +243,17 @@ def test_keys_change_only_what_they_should(tmp_path):
     assert eval_dir(base, "random", 0, tmp_path) != eval_dir(base, "scripted", 0, tmp_path)
     assert model_dir(base, "bc_libero", 0, tmp_path) != model_dir(base, "rwm_libero", 0,
                                                                   tmp_path)
+    # the state variant's options leave the pixel keys as they were (render=true, no mlp_*)
+    assert dataset_dir(base, tmp_path).name == "libero_goal-" + dataset_dir(
+        base, tmp_path).name.split("-", 1)[1]
+    mlp = apply_overrides(base, ["model.mlp_hidden=64"])
+    assert model_dir(mlp, "rwm_libero", 0, tmp_path) == model_dir(base, "rwm_libero", 0, tmp_path)
+    state = make_config("state", "libero_goal")
+    wide = apply_overrides(state, ["model.mlp_hidden=64"])
+    assert model_dir(wide, "rwm_libero", 0, tmp_path) != model_dir(state, "rwm_libero", 0,
+                                                                   tmp_path)
+    norender = apply_overrides(base, ["data.render=false"])
+    assert dataset_dir(norender, tmp_path) != dataset_dir(base, tmp_path)
 
 
 def test_table2_is_an_experiment_with_floors_and_a_ceiling(tmp_path):
@@ -220,7 +272,7 @@ def test_table2_is_an_experiment_with_floors_and_a_ceiling(tmp_path):
     ev = next(j for j in p.jobs if j.kind == "eval" and j.method == "rwm_libero")
     assert len(ev.deps) == 2 and all(c.cfg.model.lambda_delta == 0.5 for c in p.cells)
     assert p.out.name.startswith("table2-smoke-")
-    for bad in (dict(envs=["pusht"]), dict(methods=["rwm"]), dict(preset="state")):
+    for bad in (dict(envs=["pusht"]), dict(methods=["rwm"]), dict(preset="huge")):
         with pytest.raises(ConfigError):
             plan("table2", **{"preset": "smoke", "runs": tmp_path, **bad})
 
@@ -330,3 +382,23 @@ def test_table2_smoke_end_to_end(tmp_path):
     assert set(df["method"]) == {"rwm_libero", "bc_libero", "random", "noop", "scripted"}
     assert set(df["task"]) == {8}
     assert meta["demo_success"][0]["succeeded"] >= 1 and not meta["failures"]
+
+
+@pytest.mark.slow
+@needs_libero
+def test_table2_state_variant_end_to_end(tmp_path):
+    """``harness run table2 --preset state_smoke``: render-free demonstrations, the learned rows
+    on LIBERO's qpos, the floors and the ceiling, one task."""
+    import pandas as pd
+
+    from envs.dataset import TrajectoryDataset
+    from harness.experiments import plan, run
+
+    out = run(plan("table2", preset="state_smoke", runs=tmp_path), tmp_path, workers=1)
+    meta = json.loads((out / "meta.json").read_text())
+    df = pd.read_parquet(out / "episodes.parquet")
+    assert set(df["method"]) == {"rwm_libero", "bc_libero", "random", "noop", "scripted"}
+    assert not meta["failures"]
+    (data,) = {c["dataset"] for c in meta["cells"].values()}
+    ds = TrajectoryDataset(tmp_path / data)
+    assert not ds.has_frames and ds.probe_state.shape[1] == 41
