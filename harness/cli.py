@@ -196,7 +196,7 @@ def collect(env: EnvOpt, preset: PresetOpt = DEFAULT_PRESET, set_: SetOpt = None
     cfg = _config(env, preset, set_)
     root = _runs(runs)
     out = _build(cell_jobs(cfg, "", 0, root, "collect"), root)
-    ds = TrajectoryDataset(out, verify=False)
+    ds = TrajectoryDataset(out)  # its shards checked (a damaged one is one line, exit 2)
     m = ds.manifest
     typer.echo(f"{cfg.env}: {m['episodes']} episodes, {m['env_steps']} env steps, "
                f"{m['bytes'] / 1e6:.1f} MB, policy {m['policy']}, collected in "
@@ -491,15 +491,27 @@ def report_cmd(runs: RunsOpt = None, out: Annotated[Path | None, typer.Option(
                    "--out", help="Report folder (default <runs>/report).")] = None):
     """Build index.html (self-contained) plus the .md/.tex tables and PNG figures from the
     result folders (``<runs>/results/*``)."""
+    from harness.experiments import EXPERIMENTS
     from harness.runs import writable_folder
     from reports import results
     from reports.html import PART_LABEL, build
 
     root = _runs(runs, create=False)
     out = writable_folder(out if out is not None else root / "report", "report folder", "--out")
+    res = root / "results"
+    if res.exists() and not res.is_dir():
+        raise UsageError(f"{res} is not a folder (the results folders live in it); move it away")
+    for p in sorted(res.iterdir()) if res.is_dir() else ():
+        if not p.name.startswith(".") and not p.is_dir():  # .<name>.lock files are the locks
+            raise UsageError(f"{p} is a file where a results folder belongs; rerun its "
+                             "experiment or move the file away")
     for rs in results.find(root):  # a damaged results folder stops the report before it is built
         if rs.error and rs.error != "no meta.json":
             raise UsageError(f"{rs.path}: {rs.error}; rerun its experiment or delete the folder")
+        if not rs.error and rs.experiment not in EXPERIMENTS:
+            raise UsageError(f"{rs.path / 'meta.json'} names an unknown experiment "
+                             f"{rs.experiment!r} (known: {', '.join(EXPERIMENTS)}); rerun its "
+                             "experiment or delete the folder")
     rep = build(root, out)
     typer.echo(f"report: {rep.index}")
     if rep.present:

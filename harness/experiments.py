@@ -33,7 +33,7 @@ from pathlib import Path
 
 from envs import BUILTIN_ENVS, env_name
 from envs.dataset import MANIFEST
-from envs.files import read_json, sha256_file, write_json, write_parquet
+from envs.files import ArtifactError, read_json, sha256_file, write_json, write_parquet
 from envs.libero_venv import unavailable_reason
 from envs.plugins import FAILED
 from envs.provenance import provenance_for
@@ -375,6 +375,10 @@ def run(p: Plan, runs: Path, workers: int = 2, cluster=None) -> Path:
     why = p.spec.unavailable() if p.spec.unavailable else ""
     if why:
         raise ConfigError(why)
+    for path in (p.out.parent, p.out):  # where the results go: checked before any job runs
+        if path.exists() and not path.is_dir():
+            raise ArtifactError(f"{path} is a file where a results folder belongs; move it "
+                                "away and run the same command again")
     t0 = time.perf_counter()
     title = f"{p.spec.name} ({p.preset})"
     ex = None

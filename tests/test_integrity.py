@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 
 import pandas as pd
+import pytest
 from typer.testing import CliRunner
 
 from harness.cli import app
@@ -177,3 +178,59 @@ def test_a_foreign_or_reshaped_checkpoint_and_a_bad_lock_path_are_one_line(tmp_p
     path.mkdir()
     r = ev()
     assert r.exit_code == 2 and "cannot be opened" in r.output and str(path) in r.output
+
+
+def test_results_paths_of_the_wrong_kind_and_a_damaged_shard_are_one_line(tmp_path):
+    """A results folder that is a file stops `harness eval` before any job, and `harness
+    report`; so does a `results` path that is a file; `harness collect` of a dataset that
+    exists checks its shards."""
+    import shutil
+
+    runs = tmp_path / "runs"
+    assert _eval(runs).exit_code == 0
+    (res,) = [p for p in (runs / "results").iterdir() if p.is_dir()]
+    shutil.rmtree(res)
+    res.write_text("x")
+    for args in (None, ["report", "--runs", str(runs), "--out", str(tmp_path / "o")]):
+        r = _eval(runs) if args is None else CliRunner().invoke(app, args)
+        assert r.exit_code == 2 and "Traceback" not in r.output, r.output
+        line = r.output.strip().splitlines()[-1]
+        assert str(res) in line and "is a file where a results folder belongs" in line
+    res.unlink()
+    shutil.move(runs / "results", tmp_path / "kept")
+    (runs / "results").write_text("x")
+    r = CliRunner().invoke(app, ["report", "--runs", str(runs), "--out", str(tmp_path / "o")])
+    assert r.exit_code == 2 and "is not a folder" in r.output.strip().splitlines()[-1]
+
+    (data,) = [p for p in (runs / "datasets").iterdir() if p.is_dir()]
+    shard = sorted(data.glob("shard-*.arrow"))[0]
+    _flip(shard)
+    r = CliRunner().invoke(app, ["collect", "--env", "tworoom", "--preset", "smoke", "--runs",
+                                 str(runs)])
+    assert r.exit_code == 2 and "Traceback" not in r.output
+    assert str(shard) in r.output and "checksum mismatch" in r.output
+
+
+@pytest.mark.parametrize("meta, says", [
+    ("[1, 2, 3]", "meta.json is a JSON list, not an object"),
+    ("42", "meta.json is a JSON int, not an object"),
+    (None, "names an unknown experiment 'table9'"),
+])
+def test_a_meta_json_of_another_shape_or_experiment_is_one_line(tmp_path, meta, says):
+    import shutil
+
+    from test_reports import RUNS
+
+    runs = tmp_path / "runs"
+    shutil.copytree(RUNS, runs)
+    folder = sorted(p for p in (runs / "results").iterdir() if p.is_dir())[0]
+    path = folder / "meta.json"
+    if meta is None:
+        m = json.loads(path.read_text())
+        m["experiment"] = "table9"
+        meta = json.dumps(m)
+    path.write_text(meta)
+    r = CliRunner().invoke(app, ["report", "--runs", str(runs), "--out", str(tmp_path / "o")])
+    assert r.exit_code == 2 and "Traceback" not in r.output, r.output
+    line = r.output.strip().splitlines()[-1]
+    assert str(folder) in line and says in line
