@@ -5,6 +5,7 @@ the final weights in place (verified). No Lightning is imported here."""
 from __future__ import annotations
 
 import csv
+import json
 import os
 import random
 import zipfile
@@ -68,7 +69,17 @@ def load_module(run_dir: str | Path, device: str | torch.device = "cpu"):
         why = " ".join(str(e).split())[:200]
         raise CheckpointError(f"{path}: not a {info['method']} checkpoint that this harness "
                               f"builds ({type(e).__name__}: {why}); {again}") from None
+    for section, saved in info.items():  # config.json says what trained it: the same sections
+        held = mod.hparams.get(section)
+        if isinstance(saved, dict) and isinstance(held, dict) and _plain(saved) != _plain(held):
+            raise CheckpointError(f"{run_dir / 'config.json'}: its {section!r} section does not "
+                                  f"match the checkpoint's (edited since training?); {again}")
     return mod.eval()
+
+
+def _plain(d: dict):
+    """A config section as JSON would hold it (tuples as lists)."""
+    return json.loads(json.dumps(d, default=str))
 
 
 def read_metrics(run_dir: Path) -> dict[str, float]:

@@ -234,3 +234,21 @@ def test_a_meta_json_of_another_shape_or_experiment_is_one_line(tmp_path, meta, 
     assert r.exit_code == 2 and "Traceback" not in r.output, r.output
     line = r.output.strip().splitlines()[-1]
     assert str(folder) in line and says in line
+
+
+def test_a_model_config_edited_after_training_is_one_line(smoke_model, tmp_path):
+    """config.json says what trained a model; edited afterwards (another latent size, another
+    learning rate) it no longer matches the checkpoint's own sections: one line naming it."""
+    import shutil
+
+    from models.checkpoints import CheckpointError, load_module
+
+    run = tmp_path / "run"
+    shutil.copytree(smoke_model("tworoom", "rwm"), run)
+    load_module(run)  # as trained: loads
+    info = json.loads((run / "config.json").read_text())
+    info["train"]["lr"] = info["train"]["lr"] * 10
+    (run / "config.json").write_text(json.dumps(info))
+    with pytest.raises(CheckpointError, match=r"config.json: its 'train' section does not "
+                                              r"match the checkpoint's"):
+        load_module(run)
