@@ -139,4 +139,5 @@ def evaluate(cfg: LiberoConfig, method: str, seed: int, out: Path, run: Path | N
             write_part(df, part)
             parts.append(df)
     full = pd.concat(parts, ignore_index=True).sort_values(["task", "eval_seed", "episode"])
-    finish_rows(out, "eval", full, episodes=len(full), sr=float(full.success.mean()))
+    finish_rows(out, "eval", full, [out / f"task{t}.parquet" for t in ev.tasks],
+                episodes=len(full), sr=float(full.success.mean()))

@@ -29,14 +29,20 @@ IMAGES = ("strip.png", "failures.png", "decode.png")
 """The images a stage folder may hold, which the results gatherer copies into the report."""
 
 
-def finish_rows(folder: Path, kind: str, df, **status) -> None:
+def finish_rows(folder: Path, kind: str, df, parts=(), **status) -> None:
     """Write a stage's rows and then its done status with their checksum (what
-    :func:`read_rows` checks) and those of the folder's images (what :func:`image` checks)."""
+    :func:`read_rows` checks) and those of the folder's images (what :func:`image` checks);
+    then remove the resumable ``parts`` the rows were built from (nothing reads them again, so
+    none is left to go stale)."""
     folder = Path(folder)
     sha = write_parquet(df, folder / ROWS[kind])
     images = {n: sha256_file(folder / n) for n in IMAGES if (folder / n).is_file()}
     write_json(folder / "status.json", {"state": "done", **status, "sha256": sha,
                                         "images": images})
+    for part in parts:
+        part = Path(part)
+        for p in (part, part.with_name(part.name + ".sha256")):
+            p.unlink(missing_ok=True)
 
 
 def image(folder: Path, name: str) -> Path | None:

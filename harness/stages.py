@@ -234,7 +234,8 @@ def evaluate(cfg: AnyConfig, method: str, seed: int, runs: Path) -> Path:
             write_part(df, part)
             parts.append(df)
         full = pd.concat(parts, ignore_index=True)
-        finish_rows(out, "eval", full, episodes=len(full), sr=float(full.success.mean()))
+        finish_rows(out, "eval", full, [out / f"seed{es}.parquet" for es in ev.eval_seeds],
+                    episodes=len(full), sr=float(full.success.mean()))
     return out
 
 

@@ -81,10 +81,15 @@ def test_a_damaged_part_is_evaluated_again(tmp_path):
     runs = tmp_path / "runs"
     assert _eval(runs).exit_code == 0
     (folder,) = [p for p in (runs / "evals").iterdir() if p.is_dir()]
+    from harness.rows import write_part
+
     first = pd.read_parquet(folder / "episodes.parquet")
-    (part,) = folder.glob("seed*.parquet")
+    assert not list(folder.glob("seed*.parquet*"))  # a finished cell keeps its rows only
+    (es,) = set(first["eval_seed"])
+    part = folder / f"seed{es}.parquet"  # the evaluation as an interrupted run left it
+    write_part(first[first["eval_seed"] == es], part)
     assert (folder / f"{part.name}.sha256").exists()
-    (folder / "episodes.parquet").unlink()  # the evaluation as an interrupted run left it
+    (folder / "episodes.parquet").unlink()
     (folder / "status.json").write_text(json.dumps({"state": "running"}))
     _flip(part)
     r = _eval(runs)
