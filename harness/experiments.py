@@ -406,6 +406,8 @@ def run(p: Plan, runs: Path, workers: int = 2, cluster=None) -> Path:
                 df[key.split(".", 1)[1]] = _get(c.cfg, key)
             frames.append(df)
         done = is_done(p.spec.stage, c.folder)
+        if done:  # the config the cell ran with, as its stage recorded it
+            image(c.folder, "config.json")
         strip = done and image(c.folder, "decode.png" if p.spec.stage == "probe"
                                else "strip.png")  # checked against its checksum
         if strip:

@@ -27,6 +27,9 @@ ROWS = {"eval": "episodes.parquet", "probe": "probes.parquet"}
 
 IMAGES = ("strip.png", "failures.png", "decode.png")
 """The images a stage folder may hold, which the results gatherer copies into the report."""
+RECORDED = (*IMAGES, "config.json")
+"""The files beside a stage's rows whose checksums its done status records (the images, and
+the config the cell ran with)."""
 
 
 def finish_rows(folder: Path, kind: str, df, parts=(), **status) -> None:
@@ -36,7 +39,7 @@ def finish_rows(folder: Path, kind: str, df, parts=(), **status) -> None:
     none is left to go stale)."""
     folder = Path(folder)
     sha = write_parquet(df, folder / ROWS[kind])
-    images = {n: sha256_file(folder / n) for n in IMAGES if (folder / n).is_file()}
+    images = {n: sha256_file(folder / n) for n in RECORDED if (folder / n).is_file()}
     write_json(folder / "status.json", {"state": "done", **status, "sha256": sha,
                                         "images": images})
     for part in parts:
@@ -46,7 +49,7 @@ def finish_rows(folder: Path, kind: str, df, parts=(), **status) -> None:
 
 
 def image(folder: Path, name: str) -> Path | None:
-    """A finished stage folder's image ``name``, verified against the checksum its stage
+    """A finished stage folder's image (or other recorded file) ``name``, verified against the checksum its stage
     recorded (a mismatch, or a recorded image gone, is one line); None when the stage drew
     none. Folders finished before image checksums were recorded are taken as they are."""
     folder = Path(folder)

@@ -74,6 +74,11 @@ def test_a_cells_images_are_checked_before_the_report_copies_them(tmp_path):
     (folder / "strip.png").unlink()  # recorded, then gone: one line as well
     r = _eval(runs)
     assert r.exit_code == 2 and "strip.png" in r.output.strip().splitlines()[-1]
+    # the config the cell ran with is recorded too
+    assert "config.json" in status["images"]
+    (folder / "config.json").write_text("{not json")
+    r = _eval(runs)
+    assert r.exit_code == 2 and str(folder / "config.json") in r.output.strip().splitlines()[-1]
 
 
 def test_a_damaged_part_is_evaluated_again(tmp_path):
