@@ -9,7 +9,7 @@ import numpy as np
 from envs.base import CollectPolicy
 from envs.libero import GRIP_CLOSE, GRIP_OPEN, LiberoGoal
 
-SCRIPT_VERSION = 1
+SCRIPT_VERSION = 2
 """Version of :class:`LiberoScripted`'s plans (part of the demonstration dataset's key: a
 changed script collects anew)."""
 
@@ -22,18 +22,17 @@ def _site(p: dict, name: str) -> np.ndarray:
     return np.asarray(p[f"site:{name}"], np.float64)
 
 
-def _handle(p: dict, level: str) -> np.ndarray:
-    """The cabinet drawer handle of ``level`` (top, middle, bottom)."""
-    hits = [np.asarray(v) for k, v in p.items() if k.startswith("geom:") and "cabinet" in k
-            and level in k]
-    if hits:
-        return np.mean(hits, 0)
-    # no handle geom: the drawer's region site, moved to the cabinet's front face
-    return _site(p, f"wooden_cabinet_1_{level}_region") + np.array([0.0, 0.1, 0.0])
+Waypoint = tuple
+"""(eef target position, gripper command, steps to hold it at least[, orientation]), or a
+function of the poses that returns the next waypoints (planned when it is reached): the
+optional fourth entry is a world-frame rotation vector applied to the eef's orientation at the
+episode's start (the target orientation from then on; without one the orientation is left
+alone)."""
 
-
-Waypoint = tuple[np.ndarray, float, int]
-"""(eef target position, gripper command, steps to hold it at least)."""
+DOWN = np.zeros(3)
+"""The start orientation (gripper pointing down, fingers opening along y)."""
+FACE_MINUS_Y = np.array([-np.pi / 2, 0.0, 0.0])
+"""Pitched to point along -y (at the cabinet's drawers), the fingers opening along z."""
 
 
 def _pick_place(obj: np.ndarray, target: np.ndarray, *, grasp_dz: float, grasp_dxy=(0.0, 0.0),
@@ -50,24 +49,57 @@ def _pick_place(obj: np.ndarray, target: np.ndarray, *, grasp_dz: float, grasp_d
             (down, GRIP_OPEN, 10), (down + np.array([0, 0, 0.12]), GRIP_OPEN, 0)]
 
 
+HANDLE_Z = {"top": 0.18393, "middle": 0.11041, "bottom": 0.04114}
+"""The handle bars' heights above the cabinet's origin (wooden_cabinet.xml)."""
+
+
+def _drawer_handle(p: dict, level: str) -> np.ndarray:
+    """The centre of the ``level`` drawer's handle bar: at local (-0.003, -0.102, HANDLE_Z) of
+    the drawer's body (wooden_cabinet.xml); the cabinet stands turned by pi, so its front and the
+    pulling direction are +y."""
+    body = np.asarray(p[f"body:wooden_cabinet_1_cabinet_{level}"], np.float64)
+    base = _body(p, "wooden_cabinet_1")
+    return np.array([body[0] + 0.0028, body[1] + 0.1016, base[2] + HANDLE_Z[level]])
+
+
+def _open_drawer(p: dict, level: str) -> list[Waypoint]:
+    """Pitch the gripper to point at the cabinet (fingers above and below the handle bar), come
+    in along -y, close on the bar, pull it 16.5 cm along +y (LIBERO's Open: the slide joint below
+    -0.14 of its -0.16 range), let go, back off and turn down again."""
+    h = _drawer_handle(p, level)
+    out = np.array([0.0, 0.11, 0.0])
+    grip = h + np.array([0.0, 0.004, 0.0])
+    pulled = grip + np.array([0.0, 0.19, 0.0])
+    return [(h + out + np.array([0.0, 0.0, 0.06]), GRIP_OPEN, 0, FACE_MINUS_Y),
+            (h + out, GRIP_OPEN, 0, FACE_MINUS_Y), (grip, GRIP_OPEN, 0, FACE_MINUS_Y),
+            (grip, GRIP_CLOSE, 15, FACE_MINUS_Y), (pulled, GRIP_CLOSE, 0, FACE_MINUS_Y),
+            (pulled, GRIP_OPEN, 8, FACE_MINUS_Y),
+            (pulled + np.array([0.0, 0.05, 0.0]), GRIP_OPEN, 0, FACE_MINUS_Y),
+            (pulled + np.array([0.0, 0.05, 0.08]), GRIP_OPEN, 0, DOWN)]
+
+
 def task_waypoints(task: int, p: dict) -> list[Waypoint]:
     """The scripted plan of one task from the current poses (empty: no script)."""
     bowl, cheese = _body(p, "akita_black_bowl_1"), _body(p, "cream_cheese_1")
     bottle, plate = _body(p, "wine_bottle_1"), _body(p, "plate_1")
     rim = (0.0, 0.045)  # grasp the bowl by its rim, on the robot's side of it
-    if task in (0, 3):
-        level = "middle" if task == 0 else "top"
-        h = _handle(p, level)
-        pre, grip = h + np.array([0.0, 0.08, 0.0]), h + np.array([0.0, 0.01, 0.0])
-        pulled = grip + np.array([0.0, 0.17, 0.0])
-        wps = [(pre, GRIP_OPEN, 0), (grip, GRIP_OPEN, 0), (grip, GRIP_CLOSE, 10),
-               (pulled, GRIP_CLOSE, 0), (pulled, GRIP_OPEN, 8),
-               (pulled + np.array([0.0, 0.06, 0.08]), GRIP_OPEN, 0)]
-        if task == 3:
-            inside = _site(p, "wooden_cabinet_1_top_region") + np.array([0.0, 0.17, 0.0])
-            wps += _pick_place(bowl, inside, grasp_dz=0.01, grasp_dxy=rim, place_dz=0.1,
-                               lift=0.3)
-        return wps
+    if task == 0:
+        return _open_drawer(p, "middle")
+    if task == 3:
+        # In(bowl, top_region): the bowl inside the top drawer's region box, which moves out
+        # with the drawer. The open drawer would hang over the bowl (the gripper cannot reach
+        # its rim under it), so the bowl is first set down at a free spot 7 cm along +y (clear
+        # of the cream cheese and the stove); the last pick reads the poses again once the
+        # drawer is open
+        aside = np.array([-0.105, 0.07, bowl[2]])
+
+        def into_drawer(q: dict) -> list[Waypoint]:
+            return _pick_place(_body(q, "akita_black_bowl_1"),
+                               _site(q, "wooden_cabinet_1_top_region"), grasp_dz=0.01,
+                               grasp_dxy=rim, place_dz=0.03, lift=0.1)
+        return (_pick_place(bowl, aside, grasp_dz=0.01, grasp_dxy=rim, place_dz=0.04,
+                            lift=0.08)
+                + _open_drawer(p, "top") + [into_drawer])
     if task == 1:
         return _pick_place(bowl, _site(p, "flat_stove_1_cook_region"), grasp_dz=0.01,
                            grasp_dxy=rim, place_dz=0.1)
@@ -78,23 +110,42 @@ def task_waypoints(task: int, p: dict) -> list[Waypoint]:
         return _pick_place(bowl, _site(p, "wooden_cabinet_1_top_side"), grasp_dz=0.01,
                            grasp_dxy=rim, place_dz=0.08, lift=0.12)
     if task == 5:
+        # On(plate, stove_front_region): the plate's centre within +-4 cm of the region site
+        # (and on the table). The plate is a 14 cm dish with a low sloped rim; the arm cannot
+        # reach down behind it (beyond x = 0.05 m it drifts outwards and stops high), so the
+        # closed fingers press down inside the plate near its rim and drag it (by friction).
+        # The cream cheese stands on the way and cannot be gone round within reach: it is first
+        # set down at a free spot between the bowl and the stove. The plate then goes along +y
+        # (clear of the bowl) and on to 2 cm inside the region's +x, +y corner
         goal = _site(p, "main_table_stove_front_region")
-        d = goal[:2] - plate[:2]
+        aside = np.array([-0.12, 0.092, cheese[2]])
+        via = np.array([plate[0], 0.09])
+        to = np.array([goal[0] + 0.02, goal[1] + 0.015])
+        d = via - plate[:2]
         d = d / max(np.linalg.norm(d), 1e-6)
-        behind = plate + np.array([-d[0] * 0.085, -d[1] * 0.085, 0.025])
-        end = np.array([goal[0] - d[0] * 0.09, goal[1] - d[1] * 0.09, behind[2]])
-        return [(behind + np.array([0, 0, 0.1]), GRIP_CLOSE, 0), (behind, GRIP_CLOSE, 0),
-                (end, GRIP_CLOSE, 0), (end + np.array([0, 0, 0.1]), GRIP_CLOSE, 0)]
+        off = np.array([d[0] * 0.025, d[1] * 0.025, 0.03])
+        inside = plate + off
+        press = inside - np.array([0.0, 0.0, 0.05])  # held 2 cm above it: presses about 3 N
+        at_via = np.array([via[0] + off[0], via[1] + off[1], press[2]])
+        end = np.array([to[0] + off[0], to[1] + off[1], press[2]])
+        return (_pick_place(cheese, aside, grasp_dz=0.0, place_dz=0.02, lift=0.06)
+                + [(inside + np.array([0, 0, 0.06]), GRIP_CLOSE, 0), (inside, GRIP_CLOSE, 0),
+                   (press, GRIP_CLOSE, 0), (at_via, GRIP_CLOSE, 0), (end, GRIP_CLOSE, 0),
+                   (end + np.array([0, 0, 0.12]), GRIP_CLOSE, 0)])
     if task == 6:
         return _pick_place(cheese, bowl, grasp_dz=0.0, place_dz=0.09)
     if task == 7:
-        # the knob turns about z; push its fin (2.5 cm on +x of the axis) towards +y
+        # Turnon(flat_stove): the knob's hinge (about z, at the button body) at 0.5 rad or more.
+        # Its grip is a bar 9 cm long along x and 2.4 cm wide over the hinge: grasp it across
+        # its width at the hinge and turn the gripper 0.9 rad about z
         knob = np.asarray(p.get("body:flat_stove_1_button", _body(p, "flat_stove_1")),
                           np.float64)
-        start = knob + np.array([0.03, -0.045, 0.03])
-        end = knob + np.array([0.0, 0.05, 0.03])
-        return [(start + np.array([0, 0, 0.1]), GRIP_CLOSE, 0), (start, GRIP_CLOSE, 0),
-                (end, GRIP_CLOSE, 0), (end + np.array([0, 0, 0.1]), GRIP_CLOSE, 0)]
+        q0 = float(p.get("joint:flat_stove_1_button", 0.0))
+        at = knob + np.array([0.0, 0.0, 0.03])
+        up = at + np.array([0.0, 0.0, 0.1])
+        yaw0, yaw1 = np.array([0.0, 0.0, q0]), np.array([0.0, 0.0, q0 + 0.9])
+        return [(up, GRIP_OPEN, 0, yaw0), (at, GRIP_OPEN, 0, yaw0), (at, GRIP_CLOSE, 12, yaw0),
+                (at, GRIP_CLOSE, 10, yaw1), (at, GRIP_OPEN, 8, yaw1), (up, GRIP_OPEN, 0, yaw1)]
     if task == 8:
         return _pick_place(bowl, plate, grasp_dz=0.01, grasp_dxy=rim, place_dz=0.08)
     if task == 9:
@@ -103,50 +154,91 @@ def task_waypoints(task: int, p: dict) -> list[Waypoint]:
     return []
 
 
+def _rotvec_to_mat(v: np.ndarray) -> np.ndarray:
+    th = float(np.linalg.norm(v))
+    if th < 1e-12:
+        return np.eye(3)
+    k = np.asarray(v, np.float64) / th
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(th) * kx + (1 - np.cos(th)) * kx @ kx
+
+
+def _mat_to_rotvec(r: np.ndarray) -> np.ndarray:
+    c = np.clip((np.trace(r) - 1) / 2, -1.0, 1.0)
+    th = float(np.arccos(c))
+    w = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+    if th < 1e-9:
+        return 0.5 * w
+    if np.pi - th < 1e-4:  # half a turn: the axis from the symmetric part
+        k = np.sqrt(np.clip((np.diag(r) + 1) / 2, 0, None))
+        k = k * np.where(w >= 0, 1.0, -1.0)
+        return th * k / max(np.linalg.norm(k), 1e-12)
+    return th * w / (2 * np.sin(th))
+
+
 class LiberoScripted(CollectPolicy):
     """Waypoints from the object poses at the episode's start, a proportional controller on the
-    eef position, AR(1) noise (``noise`` in action units, correlation ``rho``) on the translation,
-    and a gripper command per waypoint. ``done`` after the last waypoint (then it holds still)."""
+    eef position (and, for waypoints that name one, on the eef orientation), AR(1) noise
+    (``noise`` in action units, correlation ``rho``) on the translation, and a gripper command
+    per waypoint. ``done`` after the last waypoint (then it holds still)."""
 
     name = "scripted"
 
     def __init__(self, noise: float = 0.1, rho: float = 0.8, gain: float = 12.0,
-                 tolerance: float = 0.012, patience: int = 60):
+                 tolerance: float = 0.012, patience: int = 60, rot_gain: float = 1.0,
+                 rot_tolerance: float = 0.08):
         self.noise, self.rho, self.gain, self.tol = noise, rho, gain, tolerance
         self.patience = patience
         """Steps after which a waypoint that cannot be reached (a push blocked by its object,
         the arm at its reach) is given up for the next one."""
+        self.rot_gain, self.rot_tol = rot_gain, rot_tolerance
 
     def reset(self, env: LiberoGoal, rng: np.random.Generator) -> None:
         p = env.poses()
         self.plan = task_waypoints(env.task, p)
         self.k, self.held, self.eps, self.spent = 0, 0, np.zeros(3), 0
         self.eef = np.asarray(p["eef"])
+        self.r0 = _rotvec_to_mat(np.asarray(env.proprio()[3:6], np.float64))
+        self.r_target = None
 
     @property
     def done(self) -> bool:
         return self.k >= len(self.plan)
 
+    def _next(self) -> None:
+        self.k, self.held, self.spent = self.k + 1, 0, 0
+
     def __call__(self, env: LiberoGoal, rng: np.random.Generator) -> np.ndarray:
         a = np.zeros(7, np.float32)
+        while not self.done and callable(self.plan[self.k]):  # a stage planned only now
+            self.plan[self.k:self.k + 1] = list(self.plan[self.k](env.poses()))
         if self.done:
             a[6] = self.plan[-1][1] if self.plan else GRIP_OPEN
             return a
-        eef = env.proprio()[:3].astype(np.float64)
-        target, grip, hold = self.plan[self.k]
+        pro = env.proprio().astype(np.float64)
+        eef = pro[:3]
+        target, grip, hold = self.plan[self.k][:3]
+        if len(self.plan[self.k]) > 3:
+            self.r_target = _rotvec_to_mat(self.plan[self.k][3]) @ self.r0
+        rot_err = np.zeros(3)
+        if self.r_target is not None:
+            rot_err = _mat_to_rotvec(self.r_target @ _rotvec_to_mat(pro[3:6]).T)
         err = target - eef
         self.spent += 1
+        at = np.linalg.norm(err) < self.tol and np.linalg.norm(rot_err) < self.rot_tol
         if self.spent > self.patience + hold:
-            self.k, self.held, self.spent = self.k + 1, 0, 0
-        elif np.linalg.norm(err) < self.tol:
+            self._next()
+        elif at:
             self.held += 1
             if self.held >= max(1, hold):
-                self.k, self.held, self.spent = self.k + 1, 0, 0
-        elif hold and self.held:
-            self.held += 1  # a gripper wait counts even if the arm drifts a little
+                self._next()
+        elif hold and (self.held or np.linalg.norm(err) < 3 * self.tol):
+            self.held += 1  # a gripper wait counts even if the arm drifts or is held off a bit
             if self.held >= hold:
-                self.k, self.held, self.spent = self.k + 1, 0, 0
+                self._next()
         self.eps = self.rho * self.eps + np.sqrt(1 - self.rho ** 2) * rng.normal(0, self.noise, 3)
         a[:3] = np.clip(self.gain * err + self.eps, -1.0, 1.0)
+        if self.r_target is not None:
+            a[3:6] = np.clip(self.rot_gain * rot_err, -0.6, 0.6)
         a[6] = grip
         return a

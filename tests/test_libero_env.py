@@ -73,6 +73,8 @@ def _poses(rng) -> dict:
                  "flat_stove_1", "wooden_cabinet_1", "wine_rack_1"):
         p[f"body:{name}_main"] = np.array([*rng.uniform(-0.2, 0.1, 2), 0.9])
     p["body:flat_stove_1_button"] = p["body:flat_stove_1_main"]
+    for level in ("top", "middle", "bottom"):  # the drawers' bodies (at the cabinet, closed)
+        p[f"body:wooden_cabinet_1_cabinet_{level}"] = p["body:wooden_cabinet_1_main"]
     for site in ("flat_stove_1_cook_region", "wooden_cabinet_1_top_side",
                  "wine_rack_1_top_region", "main_table_stove_front_region",
                  "wooden_cabinet_1_top_region", "wooden_cabinet_1_middle_region"):
@@ -102,7 +104,9 @@ def test_scripted_policy_walks_its_waypoints(task):
     rng = np.random.default_rng(task)
     arm = PointArm(task, rng)
     plan = task_waypoints(task, arm.poses())
-    assert plan and all(w[0].shape == (3,) and w[1] in (-1.0, 1.0) for w in plan)
+    fixed = [w for w in plan if not callable(w)]  # a callable: a stage planned when reached
+    assert fixed and all(w[0].shape == (3,) and w[1] in (-1.0, 1.0) for w in fixed)
+    assert all(len(w) == 3 or np.shape(w[3]) == (3,) for w in fixed)
     pol = LiberoScripted(noise=0.05)
     pol.reset(arm, rng)
     closes = 0
