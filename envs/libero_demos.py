@@ -231,3 +231,15 @@ def episode_tasks(ds) -> np.ndarray:
     """The task id of every row of a LIBERO-Goal dataset (from its manifest)."""
     table = dict((int(e), int(t)) for e, t in ds.manifest.get("episode_task", []))
     return np.array([table[int(e)] for e in ds.episode], np.int64)
+
+
+def expert_episode(env: LiberoGoal, task: int, init: int, *, noise: float, seed: int = 0,
+                   max_steps: int = 600) -> tuple[bool, int]:
+    """The scripted expert once on ``task`` from init state ``init`` (the demonstrations' loop,
+    :func:`demo_episode`, without images): (success, env steps until LIBERO's checker first
+    succeeded, or ``max_steps``)."""
+    env.task = env._check_task(task)
+    rng = np.random.default_rng(np.random.SeedSequence([seed, task, init, int(noise > 0)]))
+    ep = demo_episode(env, LiberoScripted(noise=noise), rng, init=init, max_steps=max_steps,
+                      after=0, render_every=max_steps + 1)
+    return ep is not None, (len(ep["step"]) - 1 if ep is not None else max_steps)

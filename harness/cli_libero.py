@@ -1,5 +1,6 @@
-"""The LIBERO-Goal commands: ``harness libero setup`` (build the worker's virtualenv) and
-``harness libero check``. Table 2 itself runs as every experiment: ``harness run table2``."""
+"""The LIBERO-Goal commands: ``harness libero setup`` (build the worker's virtualenv),
+``harness libero check`` and ``harness libero experts`` (the scripted experts' success per task).
+Table 2 itself runs as every experiment: ``harness run table2``."""
 
 from __future__ import annotations
 
@@ -42,3 +43,90 @@ def check_cmd():
     typer.echo("versions: " + ", ".join(f"{k} {v}" for k, v in info["versions"].items()))
     for i, (name, lang) in enumerate(zip(info["tasks"], info["languages"])):
         typer.echo(f"T{i} {name}: {lang}")
+
+
+def parse_ids(text: str, lo: int, hi: int, what: str) -> list[int]:
+    """``"all"``, ``"3"``, ``"0,3,5"``, ``"0-24"`` or a mix (``"0-4,9"``) -> sorted distinct ids,
+    each in ``lo..hi``; a ValueError that says what is wrong otherwise."""
+    text = text.strip()
+    if text == "all":
+        return list(range(lo, hi + 1))
+    out: set[int] = set()
+    for part in text.split(","):
+        part = part.strip()
+        a, dash, b = part.partition("-") if not part.startswith("-") else (part, "", "")
+        if not (a.strip().isdigit() and (not dash or b.strip().isdigit())):
+            raise ValueError(f"bad {what} {part!r} (expected numbers like 3, 0,3 or 0-24)")
+        first, last = int(a), int(b) if dash else int(a)
+        if first > last:
+            raise ValueError(f"{what} range {part!r} runs backwards")
+        for i in range(first, last + 1):
+            if not lo <= i <= hi:
+                raise ValueError(f"{what} {i} out of range {lo}..{hi}")
+            out.add(i)
+    return sorted(out)
+
+
+def _pct(k: int, n: int) -> str:
+    return f"{k}/{n} ({round(100 * k / n)} %)"
+
+
+@libero_app.command("experts")
+def experts_cmd(
+        tasks: Annotated[str, typer.Option(help="Tasks: all, 3, 0,3 or 0-4.")] = "all",
+        inits: Annotated[str, typer.Option(help="LIBERO init states (0..49): 0-24, 0,5, ...")]
+        = "0-24",
+        noise: Annotated[float, typer.Option(
+            help="The demonstrations' AR(1) noise (action units); 0: only without noise.")]
+        = 0.1,
+        max_steps: Annotated[int, typer.Option(help="Env steps per episode at most.")] = 600,
+        seed: Annotated[int, typer.Option(help="Seed of the noise.")] = 0):
+    """Run the scripted experts (``envs.libero_scripted.LiberoScripted``) from LIBERO's init
+    states, one simulator, sequentially; print per task the successes without noise and with
+    the demonstrations' noise."""
+    import time
+
+    from envs.libero import N_TASKS, TASKS, LiberoGoal
+    from envs.libero_demos import expert_episode
+    from envs.libero_venv import unavailable_reason
+
+    try:
+        task_ids = parse_ids(tasks, 0, N_TASKS - 1, "task")
+        init_ids = parse_ids(inits, 0, 49, "init state")
+        if noise < 0 or max_steps < 1:
+            raise ValueError("--noise must be >= 0 and --max-steps >= 1")
+    except ValueError as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2) from None
+    why = unavailable_reason()
+    if why:
+        typer.echo(f"LIBERO unavailable: {why}", err=True)
+        raise typer.Exit(1)
+    levels = [0.0] + ([noise] if noise > 0 else [])
+    total = len(task_ids) * len(init_ids) * len(levels)
+    env = LiberoGoal(resolution=16)
+    done, t0, lines = 0, time.perf_counter(), []
+    try:
+        for t in task_ids:
+            wins = []
+            for nz in levels:
+                k = 0
+                for j in init_ids:
+                    ok, steps = expert_episode(env, t, j, noise=nz, seed=seed,
+                                               max_steps=max_steps)
+                    k += ok
+                    done += 1
+                    typer.echo(f"[{done}/{total} {time.perf_counter() - t0:.0f}s] T{t} init {j}"
+                               f" noise {nz:g}: {'success' if ok else 'failure'} ({steps} steps)",
+                               err=True)
+                wins.append(k)
+            n = len(init_ids)
+            line = f"T{t} {TASKS[t]}: {_pct(wins[0], n)} without noise"
+            if len(wins) > 1:
+                line += f", {_pct(wins[1], n)} with noise {noise:g}"
+            typer.echo(line)
+            lines.append(line)
+    finally:
+        env.close()
+    if len(task_ids) > 1:
+        typer.echo(f"({len(init_ids)} init states each, {time.perf_counter() - t0:.0f} s)")
