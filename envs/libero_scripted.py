@@ -149,8 +149,12 @@ def task_waypoints(task: int, p: dict) -> list[Waypoint]:
     if task == 8:
         return _pick_place(bowl, plate, grasp_dz=0.01, grasp_dxy=rim, place_dz=0.08)
     if task == 9:
-        return _pick_place(bottle, _site(p, "wine_rack_1_top_region"), grasp_dz=0.05,
-                           place_dz=0.05, lift=0.12, approach=0.2)
+        # On(bottle, wine_rack_1_top_region): the bottle's base in a slanted slot just above the
+        # rack's top front bar (the site's box, tilted with the rack). The bottle is 16 cm tall,
+        # its neck (1 cm wide) from 5 to 16 cm: grasped lower, the neck runs into the palm; it
+        # is held by the neck 10.5 cm up and set down with its base 1 cm above the site
+        return _pick_place(bottle, _site(p, "wine_rack_1_top_region"), grasp_dz=0.105,
+                           place_dz=0.115, lift=0.25, approach=0.2)
     return []
 
 
