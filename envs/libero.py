@@ -21,8 +21,8 @@ per task (``options={"init": j}``).
 The pieces around the env: ``envs.libero_venv`` (LIBERO's interpreter and the worker client),
 ``envs.libero_scripted`` (the scripted policy) and ``envs.libero_demos`` (the demonstrations).
 :class:`~envs.libero_scripted.LiberoScripted` is the demonstration policy: waypoints from the simulator's object poses
-(approach, grasp, carry, place; pull a drawer; push a plate; press the stove knob) tracked by a
-proportional controller, with AR(1) noise on the translation. :func:`~envs.libero_demos.collect_demos` runs it on
+(approach, grasp, carry, place; pull a drawer by its handle; drag a plate; turn the stove knob)
+tracked by a proportional controller, with AR(1) noise on the translation. :func:`~envs.libero_demos.collect_demos` runs it on
 every task and keeps the successful episodes in the harness's Arrow dataset format, with the task
 of each episode in the manifest (``episode_task``) and the per-task success counts
 (``demo_success``).

@@ -1,6 +1,9 @@
 """The scripted LIBERO-Goal demonstrations: per task, waypoints from the simulator's object poses
-(approach, grasp, carry, place; pull a drawer; push a plate; press the stove knob) tracked by a
-proportional controller with AR(1) noise on the translation (:class:`LiberoScripted`)."""
+(approach, grasp, carry, place; open a drawer by its handle with the gripper pitched at the
+cabinet; set an object aside first; grasp and turn the stove knob; drag the plate) tracked by a
+proportional controller on the eef position and, where a waypoint names one, its orientation,
+with AR(1) noise on the translation (:class:`LiberoScripted`). docs/libero.md has each task's
+strategy and the measured success."""
 
 from __future__ import annotations
 
