@@ -96,15 +96,11 @@ def read(folder: Path) -> ResultSet:
     except (OSError, json.JSONDecodeError) as e:
         rs.error = f"meta.json unreadable: {e}"
         return rs
-    if not isinstance(rs.meta, dict):  # valid JSON of another shape (a list, a number)
-        rs.error = f"meta.json is a JSON {type(rs.meta).__name__}, not an object"
-        rs.meta = {}
-        return rs
     try:
         rs.meta = parse_meta(rs.meta).model_dump(mode="json")
-    except SchemaError as e:
+    except SchemaError as e:  # another shape (a list, a number, fields off the schema)
         rs.error = str(e)
-        rs.meta = {}
+        rs.meta = {}  # nothing of it is used, not even to rank the folder
         return rs
     bad = _checksum_error(rs.path, rs.meta["checksums"])
     if bad:

@@ -222,8 +222,8 @@ def test_results_paths_of_the_wrong_kind_and_a_damaged_shard_are_one_line(tmp_pa
 
 
 @pytest.mark.parametrize("meta, says", [
-    ("[1, 2, 3]", "meta.json is a JSON list, not an object"),
-    ("42", "meta.json is a JSON int, not an object"),
+    ("[1, 2, 3]", "meta.json holds list, not an object"),
+    ("42", "meta.json holds int, not an object"),
     (None, "names an unknown experiment 'table9'"),
 ])
 def test_a_meta_json_of_another_shape_or_experiment_is_one_line(tmp_path, meta, says):
