@@ -58,6 +58,7 @@ def test_damaged_rows_are_one_line_and_missing_rows_are_rebuilt(tmp_path):
     assert "Traceback" not in r.output
 
 
+@pytest.mark.faults  # several commands end to end: .ci/run runs it
 def test_a_cells_images_are_checked_before_the_report_copies_them(tmp_path):
     """An evaluation cell's strip is recorded with its rows; one modified after the cell
     finished is one line when the results are gathered, not a picture the report shows."""
@@ -190,6 +191,7 @@ def test_a_foreign_or_reshaped_checkpoint_and_a_bad_lock_path_are_one_line(tmp_p
     assert r.exit_code == 2 and "cannot be opened" in r.output and str(path) in r.output
 
 
+@pytest.mark.faults  # several commands end to end: .ci/run runs it
 def test_results_paths_of_the_wrong_kind_and_a_damaged_shard_are_one_line(tmp_path):
     """A results folder that is a file stops `harness eval` before any job, and `harness
     report`; so does a `results` path that is a file; `harness collect` of a dataset that

@@ -163,6 +163,7 @@ def test_bench_gpu_on_the_cpu_at_the_smoke_size(tmp_path):
     assert not list((tmp_path / "bench").glob("gpu*.json"))
 
 
+@pytest.mark.slow  # two spawned trainings: .ci/run runs this file with -m ''
 def test_bench_train_measures_any_method_trained_from_scratch(tmp_path, capsys):
     """``harness bench train --method lewm``: LeWM's own module and losses, through both loops
     (its losses are a dict, RWM's a dataclass), with the method named in the table."""
