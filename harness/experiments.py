@@ -48,7 +48,7 @@ from harness.config import (
     make_config,
     to_dict,
 )
-from harness.rows import image, read_rows
+from harness.rows import read_rows, recorded
 from harness.runs import dataset_dir, model_dir, suffixed
 from harness.scheduler import Job, cell_jobs, merge, run_jobs
 from harness.stages import is_done
@@ -407,14 +407,14 @@ def run(p: Plan, runs: Path, workers: int = 2, cluster=None) -> Path:
             frames.append(df)
         done = is_done(p.spec.stage, c.folder)
         if done:  # the config the cell ran with, as its stage recorded it
-            image(c.folder, "config.json")
-        strip = done and image(c.folder, "decode.png" if p.spec.stage == "probe"
+            recorded(c.folder, "config.json")
+        strip = done and recorded(c.folder, "decode.png" if p.spec.stage == "probe"
                                else "strip.png")  # checked against its checksum
         if strip:
             entry["strip"] = f"strips/{c.id}.png"
             (p.out / "strips").mkdir(exist_ok=True)
             shutil.copyfile(strip, p.out / entry["strip"])
-        fails = done and p.spec.stage == "eval" and image(c.folder, "failures.png")
+        fails = done and p.spec.stage == "eval" and recorded(c.folder, "failures.png")
         if fails:  # typical failures: start, end, goal
             entry["failure_strip"] = f"strips/{c.id}-failures.png"
             (p.out / "strips").mkdir(exist_ok=True)

@@ -34,7 +34,7 @@ the config the cell ran with)."""
 
 def finish_rows(folder: Path, kind: str, df, parts=(), **status) -> None:
     """Write a stage's rows and then its done status with their checksum (what
-    :func:`read_rows` checks) and those of the folder's images (what :func:`image` checks);
+    :func:`read_rows` checks) and those of the folder's images (what :func:`recorded` checks);
     then remove the resumable ``parts`` the rows were built from (nothing reads them again, so
     none is left to go stale)."""
     folder = Path(folder)
@@ -48,20 +48,20 @@ def finish_rows(folder: Path, kind: str, df, parts=(), **status) -> None:
             p.unlink(missing_ok=True)
 
 
-def image(folder: Path, name: str) -> Path | None:
-    """A finished stage folder's image (or other recorded file) ``name``, verified against the checksum its stage
-    recorded (a mismatch, or a recorded image gone, is one line); None when the stage drew
-    none. Folders finished before image checksums were recorded are taken as they are."""
+def recorded(folder: Path, name: str) -> Path | None:
+    """A finished stage folder's image or other recorded file ``name``, verified against the
+    checksum its stage recorded (a mismatch, or a recorded file gone, is one line); None when
+    the stage recorded none. Folders finished before these checksums were recorded are taken as
+    they are."""
     folder = Path(folder)
     status = read_json(folder / "status.json", {}) or {}
-    recorded = status.get("images")
+    sums = status.get("images")
     path = folder / name
-    if not isinstance(recorded, dict):  # an older harness's folder
+    if not isinstance(sums, dict):  # an older harness's folder
         return path if path.is_file() else None
-    if name not in recorded:
+    if name not in sums:
         return None
-    verify(path, recorded[name], f"delete {folder} and run the same command again to build "
-                                 "it anew")
+    verify(path, sums[name], f"delete {folder} and run the same command again to build it anew")
     return path
 
 
