@@ -38,19 +38,26 @@ if not console.is_terminal:  # piped or captured: rich would wrap the table at 8
     console = Console(width=120)
 
 
-def _replans(cfg: Config, n: int, history: int, count: int, a_low, a_high, noop, rng
-             ) -> list[PlanContext]:
-    """The first ``count`` replans of ``n`` new episodes with random frames: replan r is at env
+def _replans(cfg: Config, n: int, history: int, count: int, a_low, a_high, noop, rng,
+             probe_dim: int = 1) -> list[PlanContext]:
+    """The first ``count`` replans of ``n`` new episodes with random frames (and random probe
+    states of ``probe_dim`` values, which a state encoder reads): replan r is at env
     step r * plan.h, with the frames the evaluator stores (replan steps and multiples of
     frame_skip) and passes (the newest stored frame at or before each history step)."""
     res, fs, h = cfg.data.resolution, cfg.model.frame_skip, cfg.plan.h
     ids = new_episode_ids(n)
     frames: dict[int, np.ndarray] = {}  # env step -> (n, H, W, 3)
+    probes: dict[int, np.ndarray] = {}  # env step -> (n, probe_dim)
 
     def frame(step: int) -> np.ndarray:
         if step not in frames:
             frames[step] = rng.integers(0, 256, (n, res, res, 3), dtype=np.uint8)
         return frames[step]
+
+    def probe(step: int) -> np.ndarray:
+        if step not in probes:
+            probes[step] = rng.standard_normal((n, probe_dim)).astype(np.float32)
+        return probes[step]
 
     goal, out = frame(-1), []
     for r in range(count):
@@ -64,8 +71,9 @@ def _replans(cfg: Config, n: int, history: int, count: int, a_low, a_high, noop,
             np.zeros((n, 0, res, res, 3), np.uint8),
             steps_to_goal=np.full(n, cfg.eval.goal_offset), steps_left=np.full(n, cfg.eval.budget),
             state=np.zeros((n, 1), np.float32), goal_state=np.zeros((n, 1), np.float32),
-            probe=np.zeros((n, 1), np.float32), probe_history=np.zeros((n, len(hist), 1)),
-            goal_probe=np.zeros((n, 1), np.float32), action_low=a_low, action_high=a_high,
+            probe=probe(t), probe_history=(np.stack([probe(s) for s in hist], 1) if hist else
+                                           np.zeros((n, 0, probe_dim), np.float32)),
+            goal_probe=probe(-1), action_low=a_low, action_high=a_high,
             noop=noop, episode=ids, step=np.full(n, t),
             history_steps=np.tile(np.array(hist, np.int64), (n, 1)),
         ))
@@ -76,13 +84,15 @@ def _planners(cfg: Config, action_dim: int, device: str) -> list[tuple[str, obje
     from models.gcidm import GCIDMModule, gcidm_planner
     from models.lewm import LeWMModule, cem_planner
     from models.lit import RWMModule
+    from models.methods import encoder_inputs
 
     kw = dict(model=to_dict(cfg.model), train=to_dict(cfg.train),
               resolution=cfg.data.resolution, action_dim=action_dim, total_steps=1)
     torch.manual_seed(0)
-    rwm = RWMModule(**kw, rwm=to_dict(cfg.rwm))
-    lewm = LeWMModule(**kw, lewm=to_dict(cfg.lewm))
-    gcidm = GCIDMModule(**kw, gcidm=to_dict(cfg.gcidm), lewm_hparams=dict(lewm.hparams))
+    rwm = RWMModule(**kw, rwm=to_dict(cfg.rwm), **encoder_inputs("rwm", cfg.model, cfg.env))
+    lewm = LeWMModule(**kw, lewm=to_dict(cfg.lewm), **encoder_inputs("lewm", cfg.model, cfg.env))
+    gcidm = GCIDMModule(**kw, gcidm=to_dict(cfg.gcidm), lewm_hparams=dict(lewm.hparams),
+                        **encoder_inputs("gcidm", cfg.model, cfg.env))
     p = cfg.plan
     return [
         (f"RWM h={p.h}", rwm_planner(rwm, p, device=device)),
@@ -133,6 +143,9 @@ def bench_plan(cfg: Config, episodes_batch: int = 10, repeats: int = 5,
     a_low, a_high = e.action_space.low, e.action_space.high
     noop, action_dim = e.noop_action(), int(np.prod(e.action_space.shape))
     e.close()
+    from envs import env_spec
+
+    probe_dim = int(env_spec(cfg.env).probe_state_dim)
     planners = _planners(cfg, action_dim, device)
     rwm_label, rwm = planners[0]
     planners.insert(1, (f"{rwm_label}, episode start", rwm))
@@ -142,12 +155,13 @@ def bench_plan(cfg: Config, episodes_batch: int = 10, repeats: int = 5,
         base = None
         for label, planner in planners:
             calls = _calls(planner, _replans(cfg, n, planner.history, 1, a_low, a_high, noop,
-                                             rng)[0], max(1, repeats))
+                                             rng, probe_dim)[0], max(1, repeats))
             if label.endswith("episode start"):  # new episodes at every call: nothing cached
-                ctxs = [_replans(cfg, n, planner.history, 1, a_low, a_high, noop, rng)[0]
+                ctxs = [_replans(cfg, n, planner.history, 1, a_low, a_high, noop, rng, probe_dim)[0]
                         for _ in range(calls + 1)]
             else:
-                ctxs = _replans(cfg, n, planner.history, calls + 1, a_low, a_high, noop, rng)
+                ctxs = _replans(cfg, n, planner.history, calls + 1, a_low, a_high, noop, rng,
+                                probe_dim)
             sec, cpu, steps = _time(planner, ctxs, device)
             per_step = sec / steps
             if base is None:

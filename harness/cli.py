@@ -592,7 +592,7 @@ def _torch_device(device: str, no_cuda: str):
 @guarded
 def bench_plan_cmd(
     env: EnvOpt = "tworoom",
-    preset: Annotated[str, typer.Option("--preset", help="smoke, quick or paper (the encoder "
+    preset: Annotated[str, typer.Option("--preset", help="smoke, quick, state or paper (the encoder "
                                         "size and CEM budget).")] = "quick",
     batch: Annotated[int, typer.Option("--batch", help="Episodes per planner call for the "
                                        "batched measurement (also measured: 1).")] = 10,

@@ -154,3 +154,22 @@ def test_patch_conv_is_the_convolution(cin, cout, k, stride, pad, bias, n, side)
         torch.testing.assert_close(PatchConv2d(conv)(xc), conv(xc), atol=1e-5, rtol=1e-5)
     assert not PatchConv2d.fits(torch.nn.Conv2d(4, 4, 3, groups=2))
     assert not PatchConv2d.fits(torch.nn.Conv2d(4, 4, 3, padding="same"))
+
+
+def test_bench_plan_measures_a_state_encoder(tmp_path):
+    """`harness bench plan --preset state`: the modules get the env's probe-state size and the
+    contexts carry probe states of that size (the planners read them, not the frames)."""
+    from envs import env_spec
+    from harness.bench_plan import _replans as replans
+    from harness.bench_plan import bench_plan
+    from harness.config import apply_overrides
+
+    cfg = apply_overrides(make_config("state", "tworoom"),
+                          ["plan.cem_samples=8", "plan.cem_iters=1", "plan.cem_topk=2"])
+    ctx = replans(cfg, 2, 3, 2, np.array([-1.0, -1.0]), np.array([1.0, 1.0]), np.zeros(2),
+                  np.random.default_rng(0), env_spec("tworoom").probe_state_dim)[1]
+    assert ctx.probe.shape == (2, env_spec("tworoom").probe_state_dim)
+    assert ctx.probe_history.shape[:2] == (2, 2)
+    rows = bench_plan(cfg, episodes_batch=2, repeats=1, runs=tmp_path)
+    assert {r["batch"] for r in rows} == {1, 2} and all(r["replan_ms"] > 0 for r in rows)
+    assert (tmp_path / "bench" / "plan-tworoom-state.json").exists()
