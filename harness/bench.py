@@ -204,12 +204,44 @@ def _train_rate(args: tuple) -> dict:
             if i >= warm:
                 dt += time.perf_counter() - t0
     sampler.__exit__(None, None, None)
+    gflop = gemm = 0.0
+    if mode == "plain":  # is the step compute or overhead? its FLOPs against this core's GEMM
+        gflop, gemm = _step_gflop(module, batch, t.precision), _gemm_gflops()
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     workers = sampler.workers_mb
     return {"mode": mode, "samples_s": steps * t.batch_size / dt, "step_s": dt / steps,
             "peak_rss_mb": rss, "anon_main_mb": sampler.main_mb,
             "anon_worker_mb": max(workers) if workers else 0.0, "loader_workers": len(workers),
-            "dataset_mb": sum(e["bytes"] for e in ds.manifest["shards"]) / 2**20}
+            "dataset_mb": sum(e["bytes"] for e in ds.manifest["shards"]) / 2**20,
+            "gflop_step": gflop, "gemm_gflops": gemm}
+
+
+def _step_gflop(module, batch, precision: str) -> float:
+    """GFLOP of one training step's forward and backward pass (torch's FLOP counter: matrix
+    products and convolutions, the bulk of a step; elementwise work is not counted)."""
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False) as fc:
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision.startswith("bf16")):
+            loss = _total(module.losses(batch))
+        loss.backward()
+    module.zero_grad()
+    return fc.get_total_flops() / 1e9
+
+
+def _gemm_gflops(n: int = 512, seconds: float = 0.3) -> float:
+    """fp32 GFLOP/s of an n x n x n matrix product on this process's threads: what the
+    step's FLOPs could run at."""
+    import torch
+
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    a @ b
+    calls, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        a @ b
+        calls += 1
+    return 2 * n**3 * calls / (time.perf_counter() - t0) / 1e9
 
 
 def _total(losses):
@@ -252,4 +284,12 @@ def bench_train(cfg, steps: int = 20, threads: int = 1, runs: Path | None = None
     console.print("anon: anonymous resident memory (RssAnon), the peak sampled every 0.1 s; "
                   "the memory-mapped frames are file-backed pages, shared through the page "
                   "cache, and not in it")
+    p = rows[0]
+    if p["gflop_step"] > 0 and p["gemm_gflops"] > 0:
+        floor = p["gflop_step"] / p["gemm_gflops"]
+        console.print(f"compute: {p['gflop_step']:.2f} GFLOP per step (matrix products and "
+                      f"convolutions, forward and backward), {p['gflop_step'] / p['step_s']:.1f} "
+                      f"GFLOP/s achieved; this process's fp32 GEMM runs {p['gemm_gflops']:.1f} "
+                      f"GFLOP/s, so the step's FLOPs alone take at least {floor:.3f} s "
+                      f"({floor / p['step_s']:.0%} of the plain step)")
     return rows

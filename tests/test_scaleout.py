@@ -173,7 +173,29 @@ def test_bench_train_measures_any_method_trained_from_scratch(tmp_path, capsys):
     rows = bench_train(make_config("smoke", "tworoom"), steps=2, runs=tmp_path, method="lewm")
     assert [r["mode"] for r in rows] == ["plain", "lightning"]
     assert all(r["step_s"] > 0 and r["anon_main_mb"] > 0 for r in rows)
-    assert "lewm training throughput (tworoom, smoke" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "lewm training throughput (tworoom, smoke" in out
+    assert rows[0]["gflop_step"] > 0 and rows[0]["gemm_gflops"] > 0 and "GFLOP per step" in out
+
+
+def test_a_steps_flops_count_forward_and_backward():
+    """The bench's compute floor: a linear layer's step is its forward product and the two of
+    its backward pass (input and weight gradients), 3 x 2 x n x in x out FLOPs."""
+    from harness.bench import _gemm_gflops, _step_gflop
+
+    class Tiny(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.lin = torch.nn.Linear(8, 4)
+
+        def losses(self, batch):
+            return {"total": self.lin(batch["x"]).sum()}
+
+    x = torch.randn(16, 8, requires_grad=True)
+    mod = Tiny()
+    assert _step_gflop(mod, {"x": x}, "32-true") * 1e9 == 3 * 2 * 16 * 8 * 4
+    assert mod.lin.weight.grad is None or not mod.lin.weight.grad.any()  # left as it found it
+    assert _gemm_gflops(64, seconds=0.01) > 0
 
 
 def test_evaluation_runs_on_the_device_the_model_trained_on(tmp_path, monkeypatch):
