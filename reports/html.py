@@ -131,6 +131,50 @@ def protocol_rows(rs: ResultSet) -> list[tuple[str, str]]:
             rows.append((f"probe {col} (in the rows)", _uniq(df, col)))
     if m.get("wall_s") is not None:
         rows.append(("wall time of the run", f"{m['wall_s']} s"))
+    rows.extend(cost_rows(rs))
+    return rows
+
+
+def _minutes(s: float) -> str:
+    return f"{s / 60:.1f} min"
+
+
+def cost_rows(rs: ResultSet) -> list[tuple[str, str]]:
+    """What the results cost, from the times their artifacts recorded when they were made (a
+    resumed run's own wall time covers its last invocation only): each dataset's collection,
+    each model's training, and the episodes' wall times (a batch's time shared among its
+    episodes). Each stage's wall time on the machine and under the load it ran at."""
+    m = rs.meta
+    coll = [d.get("collect_wall_s") for d in (m.get("datasets") or {}).values()
+            if isinstance(d, dict)]
+    coll = [float(v) for v in coll if isinstance(v, (int, float))]
+    models: dict[str, tuple[float, object]] = {}
+    for c in (m.get("cells") or {}).values():
+        mod = c.get("model") if isinstance(c, dict) else None
+        if isinstance(mod, dict) and isinstance(mod.get("wall_s"), (int, float)):
+            models[str(mod.get("folder"))] = (float(mod["wall_s"]), c.get("seed"))
+    df = rs.df
+    evals = (float(pd.to_numeric(df["wall_s"], errors="coerce").fillna(0).sum())
+             if df is not None and "wall_s" in df else 0.0)
+    rows: list[tuple[str, str]] = []
+    if coll:
+        rows.append(("collection, recorded", f"{_minutes(sum(coll))} over {len(coll)} "
+                                             f"dataset(s)"))
+    if models:
+        per_seed: dict[object, float] = {}
+        for wall, seed in models.values():
+            per_seed[seed] = per_seed.get(seed, 0.0) + wall
+        seeds = ", ".join(f"seed {k}: {_minutes(v)}" for k, v in sorted(
+            per_seed.items(), key=lambda kv: str(kv[0])))
+        rows.append(("training, recorded", f"{_minutes(sum(w for w, _ in models.values()))} "
+                                           f"over {len(models)} model(s) ({seeds})"))
+    if evals > 0:
+        rows.append(("evaluation, recorded", f"{_minutes(evals)} over {len(df)} episodes"))
+    if rows:
+        total = sum(coll) + sum(w for w, _ in models.values()) + evals
+        rows.append(("stage times, summed", f"{_minutes(total)}: each stage's wall time as "
+                                            "recorded, under the load it ran at; stages that "
+                                            "ran side by side count in full"))
     return rows
 
 

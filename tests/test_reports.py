@@ -483,3 +483,26 @@ def test_report_reads_a_read_only_runs_folder(tmp_path):
         for p in [runs, *sorted(before, key=lambda p: len(p.parts))]:
             p.chmod(p.stat().st_mode | stat.S_IWUSR | (stat.S_IXUSR if p.is_dir() else 0))
     assert os.access(runs, os.W_OK)
+
+
+def test_cost_rows_sum_what_the_artifacts_recorded(tmp_path):
+    """The report's cost of a results folder: collection from the datasets, training from the
+    models (once per model, by training seed), evaluation from the episodes' wall times."""
+    from reports.html import cost_rows, protocol_rows
+    from reports.results import ResultSet
+
+    meta = {"datasets": {"datasets/a": {"collect_wall_s": 120.0}, "datasets/b": {}},
+            "cells": {"x-rwm-s0": {"seed": 0, "model": {"folder": "models/r0", "wall_s": 600.0}},
+                      "x-rwm-s1": {"seed": 1, "model": {"folder": "models/r1", "wall_s": 300.0}},
+                      "x-gcidm-s0": {"seed": 0, "model": {"folder": "models/g0", "wall_s": 60.0}},
+                      "x-random-s0": {"seed": 0}}}
+    df = pd.DataFrame({"wall_s": [1.5, 1.5, 3.0]})
+    rows = dict(cost_rows(ResultSet(tmp_path, meta, df)))
+    assert rows["collection, recorded"] == "2.0 min over 1 dataset(s)"
+    assert rows["training, recorded"].startswith("16.0 min over 3 model(s)")
+    assert "seed 0: 11.0 min" in rows["training, recorded"]
+    assert rows["evaluation, recorded"] == "0.1 min over 3 episodes"
+    assert rows["stage times, summed"].startswith("18.1 min")
+    assert ("stage times, summed", rows["stage times, summed"]) in protocol_rows(
+        ResultSet(tmp_path, meta, df))
+    assert cost_rows(ResultSet(tmp_path, {}, None)) == []
