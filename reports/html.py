@@ -13,6 +13,7 @@ from __future__ import annotations
 import base64
 import json
 import platform
+import re
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -133,6 +134,36 @@ def protocol_rows(rs: ResultSet) -> list[tuple[str, str]]:
         rows.append(("wall time of the run", f"{m['wall_s']} s"))
     rows.extend(cost_rows(rs))
     return rows
+
+
+_ID = re.compile(r'(<[^>]*?\sid=")([^"]+)(")')
+
+
+def unique_ids(html: str) -> str:
+    """Each element id once in the page: the second and later elements of one id (Table 1 of
+    every results folder is ``table-table1``) get ``-2``, ``-3``, ..., so every link and
+    ``getElementById`` finds one element; the first keeps its id."""
+    seen: dict[str, int] = {}
+    taken = set(_ID_VALUE.findall(html))
+
+    def fix(m: re.Match) -> str:
+        name = m.group(2)
+        n = seen.get(name, 0) + 1
+        seen[name] = n
+        if n == 1:
+            return m.group(0)
+        new = f"{name}-{n}"
+        while new in taken:
+            n += 1
+            new = f"{name}-{n}"
+        seen[name] = n
+        taken.add(new)
+        return f"{m.group(1)}{new}{m.group(3)}"
+
+    return _ID.sub(fix, html)
+
+
+_ID_VALUE = re.compile(r'<[^>]*?\sid="([^"]+)"')
 
 
 def _minutes(s: float) -> str:
@@ -538,7 +569,7 @@ def build(runs: Path, out: Path | None = None) -> Report:
     env = Environment(loader=FileSystemLoader(str(TEMPLATES)),
                       autoescape=select_autoescape(["html"]), trim_blocks=True,
                       lstrip_blocks=True)
-    html = env.get_template("index.html").render(**ctx)
+    html = unique_ids(env.get_template("index.html").render(**ctx))
     tmp = report.index.with_name("index.html.tmp")
     tmp.write_text(html, encoding="utf-8")
     tmp.replace(report.index)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import re
 from pathlib import Path
 
 import pandas as pd
@@ -383,7 +384,9 @@ def test_report_has_a_ledger_and_a_table1_per_track(tmp_path):
     assert "table1-quick (preset quick)" in ledger and "table1-state (preset state)" in ledger
     assert ledger.count("claims hold") == 2 and "table1-smoke" not in ledger
     part = html.split('<section class="part" id="table1">')[1].split("</section>")[0]
-    assert part.count('id="table-table1"') == 3
+    assert part.count('id="table-table1') == 3  # table-table1, table-table1-2, -3
+    ids = re.findall(r'<[^>]*?\sid="([^"]+)"', html)
+    assert len(ids) == len(set(ids))  # every element id once in the page
     i, j, k = (part.index(x) for x in ("Pixels (quick): table1-quick", "State (state): "
                                        "table1-state", ">table1-smoke <small>"))
     assert i < j < k  # each track's Table 1, then the other runs
@@ -506,3 +509,14 @@ def test_cost_rows_sum_what_the_artifacts_recorded(tmp_path):
     assert ("stage times, summed", rows["stage times, summed"]) in protocol_rows(
         ResultSet(tmp_path, meta, df))
     assert cost_rows(ResultSet(tmp_path, {}, None)) == []
+
+
+def test_unique_ids_keeps_the_first_and_numbers_the_rest():
+    from reports.html import unique_ids
+
+    html = ('<p id="a">x</p><table class="t" id="a"></table><div id="b"></div>'
+            '<i id="a-2"></i><span id="a"></span> id="a" in text')
+    out = unique_ids(html)
+    assert re.findall(r'<[^>]*?\sid="([^"]+)"', out) == ["a", "a-3", "b", "a-2", "a-4"]
+    assert out.endswith(' id="a" in text')  # text outside a tag is left alone
+    assert unique_ids(out) == out
