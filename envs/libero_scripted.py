@@ -1,9 +1,9 @@
 """The scripted LIBERO-Goal demonstrations: per task, waypoints from the simulator's object poses
 (approach, grasp, carry, place; open a drawer by its handle with the gripper pitched at the
-cabinet; set an object aside first; grasp and turn the stove knob; drag the plate) tracked by a
-proportional controller on the eef position and, where a waypoint names one, its orientation,
-with AR(1) noise on the translation (:class:`LiberoScripted`). docs/libero.md has each task's
-strategy and the measured success."""
+cabinet; set an object aside first; grasp and turn the stove knob; carry the plate by its rim,
+grasping again if it slips) tracked by a proportional controller on the eef position and, where
+a waypoint names one, its orientation, with AR(1) noise on the translation
+(:class:`LiberoScripted`). docs/libero.md has each task's strategy and the measured success."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import numpy as np
 from envs.base import CollectPolicy
 from envs.libero import GRIP_CLOSE, GRIP_OPEN, LiberoGoal
 
-SCRIPT_VERSION = 2
+SCRIPT_VERSION = 3
 """Version of :class:`LiberoScripted`'s plans (part of the demonstration dataset's key: a
 changed script collects anew)."""
 
@@ -81,6 +81,53 @@ def _open_drawer(p: dict, level: str) -> list[Waypoint]:
             (pulled + np.array([0.0, 0.05, 0.08]), GRIP_OPEN, 0, DOWN)]
 
 
+PLATE_RIM = 0.06
+"""Where the fingers close on the plate's rim: this far from its centre along +y. The plate
+(plate.xml's collision boxes) has a flat floor of radius about 3 cm and eight 5 mm panels
+sloping up at about 19 deg from there to its edge at 6.6 cm, 1.1-1.6 cm above the table."""
+
+
+def _plate_by_rim(p: dict, tries: int = 3) -> list[Waypoint]:
+    """T5, On(plate, stove_front_region): the plate's centre within +-4 cm of the region site
+    and the plate touching the table. Pushing it fails (the arm cannot reach down behind it;
+    fingers pressing inside it ride over its low sloped rim; docs/libero.md), so it is carried
+    by its rim. The open gripper (fingers opening along y) comes down over the rim on the
+    plate's +y side, one finger on the plate's floor, the other on the table outside, and
+    closes there with a small downward push, pinching the sloped rim. Lifted 20 cm, the plate
+    hangs almost upright from the pinch (its centre about 7 cm below and 1 cm to -y of the
+    grip, its lowest edge about 3 cm to -y), clear of the cream cheese that stands between it
+    and the region; it is carried over the region, lowered until its lower edge is just above
+    the table 3 cm beyond the cheese's +y face, then laid down flat by moving the grip along +y
+    and down (the lower edge stays, the plate turns flat under the grip, its centre ending
+    about 5.6 cm to -y of the grip, about 2 cm inside the region's +y half and off the cheese)
+    and let go. A pinch that slips (the plate not lifted after the lift) is let go and tried
+    again from the plate's pose then, ``tries`` times in all."""
+    goal = _site(p, "main_table_stove_front_region")
+    cheese = _body(p, "cream_cheese_1")
+    z0 = _body(p, "plate_1")[2]
+
+    def attempt(q: dict, n: int) -> list[Waypoint]:
+        plate = _body(q, "plate_1")
+        grip = plate + np.array([0.0, PLATE_RIM, 0.012])
+        press = plate + np.array([0.0, PLATE_RIM, 0.0])  # below where the fingers stop
+        up = grip + np.array([0.0, 0.0, 0.2])
+        # the grip above the landing spot: the plate's lower edge 3 cm beyond the cheese's
+        # +y face (its half-width 2.1 cm), 3.2 cm to -y of the grip, and 5 mm above the table
+        over = np.array([goal[0], cheese[1] + 0.083, up[2]])
+        touch = np.array([over[0], over[1], z0 + 0.135])
+        lay = np.array([goal[0], goal[1] + 0.061, grip[2] + 0.01])
+
+        def carry(r: dict) -> list[Waypoint]:
+            if _body(r, "plate_1")[2] > z0 + 0.008 or n >= tries:
+                return [(over, GRIP_CLOSE, 0), (touch, GRIP_CLOSE, 0), (lay, GRIP_CLOSE, 0),
+                        (lay, GRIP_OPEN, 10), (lay + np.array([0.0, 0.0, 0.1]), GRIP_OPEN, 0)]
+            return [(np.asarray(r["eef"], np.float64), GRIP_OPEN, 8),
+                    lambda s: attempt(s, n + 1)]
+        return [(grip + np.array([0.0, 0.0, 0.1]), GRIP_OPEN, 0), (grip, GRIP_OPEN, 0),
+                (press, GRIP_CLOSE, 25), (up, GRIP_CLOSE, 0), carry]
+    return attempt(p, 1)
+
+
 def task_waypoints(task: int, p: dict) -> list[Waypoint]:
     """The scripted plan of one task from the current poses (empty: no script)."""
     bowl, cheese = _body(p, "akita_black_bowl_1"), _body(p, "cream_cheese_1")
@@ -113,28 +160,7 @@ def task_waypoints(task: int, p: dict) -> list[Waypoint]:
         return _pick_place(bowl, _site(p, "wooden_cabinet_1_top_side"), grasp_dz=0.01,
                            grasp_dxy=rim, place_dz=0.08, lift=0.12)
     if task == 5:
-        # On(plate, stove_front_region): the plate's centre within +-4 cm of the region site
-        # (and on the table). The plate is a 14 cm dish with a low sloped rim; the arm cannot
-        # reach down behind it (beyond x = 0.05 m it drifts outwards and stops high), so the
-        # closed fingers press down inside the plate near its rim and drag it (by friction).
-        # The cream cheese stands on the way and cannot be gone round within reach: it is first
-        # set down at a free spot between the bowl and the stove. The plate then goes along +y
-        # (clear of the bowl) and on to 2 cm inside the region's +x, +y corner
-        goal = _site(p, "main_table_stove_front_region")
-        aside = np.array([-0.12, 0.092, cheese[2]])
-        via = np.array([plate[0], 0.09])
-        to = np.array([goal[0] + 0.02, goal[1] + 0.015])
-        d = via - plate[:2]
-        d = d / max(np.linalg.norm(d), 1e-6)
-        off = np.array([d[0] * 0.025, d[1] * 0.025, 0.03])
-        inside = plate + off
-        press = inside - np.array([0.0, 0.0, 0.05])  # held 2 cm above it: presses about 3 N
-        at_via = np.array([via[0] + off[0], via[1] + off[1], press[2]])
-        end = np.array([to[0] + off[0], to[1] + off[1], press[2]])
-        return (_pick_place(cheese, aside, grasp_dz=0.0, place_dz=0.02, lift=0.06)
-                + [(inside + np.array([0, 0, 0.06]), GRIP_CLOSE, 0), (inside, GRIP_CLOSE, 0),
-                   (press, GRIP_CLOSE, 0), (at_via, GRIP_CLOSE, 0), (end, GRIP_CLOSE, 0),
-                   (end + np.array([0, 0, 0.12]), GRIP_CLOSE, 0)])
+        return _plate_by_rim(p)
     if task == 6:
         return _pick_place(cheese, bowl, grasp_dz=0.0, place_dz=0.09)
     if task == 7:
