@@ -56,13 +56,57 @@ def test_experts_without_libero_says_so_in_one_line(monkeypatch, tmp_path):
         libero._check.cache_clear()
 
 
+def _plate_poses(plate_z: float = 0.902) -> dict:
+    """The poses T5's plan reads (init state 0's, rounded), the plate at height ``plate_z``."""
+    import numpy as np
+
+    return {"body:plate_1_main": np.array([0.052, -0.028, plate_z]),
+            "body:cream_cheese_1_main": np.array([-0.039, 0.13, 0.909]),
+            "body:akita_black_bowl_1_main": np.array([-0.075, -0.011, 0.898]),
+            "body:wine_bottle_1_main": np.array([-0.21, -0.062, 0.899]),
+            "site:main_table_stove_front_region": np.array([-0.05, 0.21, 0.895]),
+            "eef": np.array([0.05, 0.03, 1.11])}
+
+
+def test_plate_plan_pinches_the_rim_and_grasps_again_if_it_slips():
+    """T5's plan (no simulator): the open gripper down over the rim 6 cm along +y of the plate's
+    centre, closed there; after the lift, the carry (laid down in the region) if the plate
+    came up, else let go and grasp again from the plate's pose then, 3 tries in all."""
+    import numpy as np
+
+    from envs.libero import GRIP_CLOSE, GRIP_OPEN
+    from envs.libero_scripted import PLATE_RIM, SCRIPT_VERSION, task_waypoints
+
+    assert SCRIPT_VERSION == 3
+    p = _plate_poses()
+    plan = task_waypoints(5, p)
+    assert [w[1] for w in plan[:4]] == [GRIP_OPEN, GRIP_OPEN, GRIP_CLOSE, GRIP_CLOSE]
+    np.testing.assert_allclose(plan[1][0][:2], [0.052, -0.028 + PLATE_RIM])
+    assert plan[1][0][2] < 0.92 and plan[3][0][2] > 1.05 and callable(plan[4])
+    carried = plan[4](_plate_poses(0.97))  # lifted: carried over the region and let go
+    assert all(not callable(w) for w in carried) and carried[-1][1] == GRIP_OPEN
+    lay = carried[2][0]
+    assert abs(lay[0] + 0.05) < 1e-9 and 0.21 < lay[1] - 0.056 < 0.25  # the plate's centre
+    n = 1
+    stage = plan[4]
+    while True:
+        out = stage(_plate_poses())  # slipped: the plate still on the table
+        if all(not callable(w) for w in out):
+            break
+        assert out[0][1] == GRIP_OPEN and callable(out[-1])
+        stage = out[-1](_plate_poses())[-1]  # the next attempt's own check
+        n += 1
+    assert n == 3  # after the third slip it goes on with the carry
+
+
 @pytest.mark.slow
 @needs_libero
-@pytest.mark.parametrize("task, init", [(0, 0), (0, 1), (3, 0), (7, 0), (7, 1), (9, 0)])
+@pytest.mark.parametrize("task, init", [(0, 0), (0, 1), (3, 0), (5, 0), (5, 1), (7, 0), (7, 1),
+                                        (9, 0)])
 def test_repaired_experts_succeed(task, init):
-    """The strategies of SCRIPT_VERSION 2 (drawers with a pitched gripper, the bowl set aside
-    before the top drawer opens, the stove knob grasped and turned) from LIBERO's init states,
-    without noise."""
+    """The repaired strategies (SCRIPT_VERSION 2: drawers with a pitched gripper, the bowl set
+    aside before the top drawer opens, the stove knob grasped and turned; 3: the plate carried
+    by its rim) from LIBERO's init states, without noise."""
     from envs.libero import LiberoGoal
     from envs.libero_demos import expert_episode
 
