@@ -174,7 +174,8 @@ def cost_rows(rs: ResultSet) -> list[tuple[str, str]]:
     """What the results cost, from the times their artifacts recorded when they were made (a
     resumed run's own wall time covers its last invocation only): each dataset's collection,
     each model's training, and the episodes' wall times (a batch's time shared among its
-    episodes). Each stage's wall time on the machine and under the load it ran at."""
+    episodes; an evaluation stage's start-up and strips are not recorded). Wall times on the
+    machine and under the load each stage ran at: a lower bound of the run's cost there."""
     m = rs.meta
     coll = [d.get("collect_wall_s") for d in (m.get("datasets") or {}).values()
             if isinstance(d, dict)]
@@ -200,12 +201,14 @@ def cost_rows(rs: ResultSet) -> list[tuple[str, str]]:
         rows.append(("training, recorded", f"{_minutes(sum(w for w, _ in models.values()))} "
                                            f"over {len(models)} model(s) ({seeds})"))
     if evals > 0:
-        rows.append(("evaluation, recorded", f"{_minutes(evals)} over {len(df)} episodes"))
+        rows.append(("evaluation episodes, recorded", f"{_minutes(evals)} over {len(df)} "
+                     "episodes (simulation and planning; a stage's start-up, goal selection "
+                     "and strips are not in it)"))
     if rows:
         total = sum(coll) + sum(w for w, _ in models.values()) + evals
-        rows.append(("stage times, summed", f"{_minutes(total)}: each stage's wall time as "
-                                            "recorded, under the load it ran at; stages that "
-                                            "ran side by side count in full"))
+        rows.append(("recorded times, summed", f"{_minutes(total)}: wall times as recorded, "
+                                               "under the load each stage ran at; stages that "
+                                               "ran side by side count in full"))
     return rows
 
 

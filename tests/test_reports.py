@@ -504,9 +504,9 @@ def test_cost_rows_sum_what_the_artifacts_recorded(tmp_path):
     assert rows["collection, recorded"] == "2.0 min over 1 dataset(s)"
     assert rows["training, recorded"].startswith("16.0 min over 3 model(s)")
     assert "seed 0: 11.0 min" in rows["training, recorded"]
-    assert rows["evaluation, recorded"] == "0.1 min over 3 episodes"
-    assert rows["stage times, summed"].startswith("18.1 min")
-    assert ("stage times, summed", rows["stage times, summed"]) in protocol_rows(
+    assert rows["evaluation episodes, recorded"].startswith("0.1 min over 3 episodes")
+    assert rows["recorded times, summed"].startswith("18.1 min")
+    assert ("recorded times, summed", rows["recorded times, summed"]) in protocol_rows(
         ResultSet(tmp_path, meta, df))
     assert cost_rows(ResultSet(tmp_path, {}, None)) == []
 
