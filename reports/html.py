@@ -143,27 +143,22 @@ def unique_ids(html: str) -> str:
     """Each element id once in the page: the second and later elements of one id (Table 1 of
     every results folder is ``table-table1``) get ``-2``, ``-3``, ..., so every link and
     ``getElementById`` finds one element; the first keeps its id."""
-    seen: dict[str, int] = {}
-    taken = set(_ID_VALUE.findall(html))
+    taken = {m.group(2) for m in _ID.finditer(html)}
+    seen: dict[str, int] = {}  # id -> the last suffix given to it (1: the first, kept)
 
     def fix(m: re.Match) -> str:
         name = m.group(2)
-        n = seen.get(name, 0) + 1
-        seen[name] = n
-        if n == 1:
+        if name not in seen:
+            seen[name] = 1
             return m.group(0)
-        new = f"{name}-{n}"
-        while new in taken:
+        n = seen[name] + 1
+        while f"{name}-{n}" in taken:
             n += 1
-            new = f"{name}-{n}"
         seen[name] = n
-        taken.add(new)
-        return f"{m.group(1)}{new}{m.group(3)}"
+        taken.add(f"{name}-{n}")
+        return f"{m.group(1)}{name}-{n}{m.group(3)}"
 
     return _ID.sub(fix, html)
-
-
-_ID_VALUE = re.compile(r'<[^>]*?\sid="([^"]+)"')
 
 
 def _minutes(s: float) -> str:
