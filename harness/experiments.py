@@ -88,6 +88,11 @@ def libero_unavailable() -> str:
 SCALING_STEPS: tuple[int, ...] = (400, 800, 1600, 3200)
 """Training budgets (``train.max_steps``) of the scaling experiment."""
 
+STATE_SCALING_STEPS: tuple[int, ...] = (1250, 5000, 20000)
+"""Its budgets on the state track (``model.encoder=mlp``): a quarter of, the same as and four
+times the state preset's 5,000 steps (a pixel budget of 3,200 is below what a state model
+trains)."""
+
 SCALING_EPISODES: tuple[int, ...] = (500, 2000, 10000)
 """Dataset sizes (``data.episodes``) of the data-scaling experiment (the state track)."""
 
@@ -145,6 +150,8 @@ class Experiment:
     """Its envs when ``--env`` is not given (a plug-in's env runs when ``--env`` names it)."""
     tags: dict[str, tuple[str, ...]] = field(default_factory=lambda: {"": ()})
     """Tag -> the config overrides of its cells ("" : none)."""
+    state_tags: dict[str, tuple[str, ...]] | None = None
+    """Its tags on the state track (``model.encoder=mlp``) where they differ (``tags`` if None)."""
     seeds: SeedRule = all_train_seeds
     table: str = "tagged"
     """The table the report draws from its rows (``reports.schema.TABLE_KINDS``)."""
@@ -152,7 +159,8 @@ class Experiment:
     @property
     def varied_keys(self) -> list[str]:
         """The config keys its tags set (``plan.h`` for the closed-loop interval)."""
-        return sorted({override_key(o) for extra in self.tags.values() for o in extra})
+        tags = [*self.tags.values(), *(self.state_tags or {}).values()]
+        return sorted({override_key(o) for extra in tags for o in extra})
     state_only: bool = False
     """Only on the state track (``model.encoder=mlp``): its datasets are too large to render."""
     reference_rows: tuple[str, ...] = REFERENCES
@@ -185,6 +193,7 @@ EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
                "several budgets on the same data", methods=("rwm", "oracle"),
                envs=("pusht", "reacher"),
                tags={f"steps{n}": (f"train.max_steps={n}",) for n in SCALING_STEPS},
+               state_tags={f"steps{n}": (f"train.max_steps={n}",) for n in STATE_SCALING_STEPS},
                table="scaling"),
     Experiment("table2", "Table 2: LIBERO-Goal per-task SR of RWM (delta predictor, proprio "
                "fusion, task conditioning) and a behaviour-cloning reference, between the "
@@ -244,6 +253,8 @@ class Plan:
     jobs: list[Job]
     out: Path
     """The results folder."""
+    tags: dict[str, tuple[str, ...]]
+    """Its tags as resolved: the experiment's, or its ``state_tags`` on the state track."""
 
 
 def _env(name: str, spec: Experiment) -> str:
@@ -287,16 +298,19 @@ def plan(name: str, *, preset: str, runs: Path, envs: list[str] | None = None,
     rows += [m for m in spec.reference_rows if refs and m not in rows]
     given = {override_key(o) for o in overrides}
     explicit = "eval.train_seeds" in given
+    cfgs, tags = {}, spec.tags
+    for e in env_list:
+        base = apply_overrides(make_config(preset, e), overrides)
+        if spec.state_tags is not None and getattr(base, "model", None) is not None \
+                and base.model.encoder == "mlp":
+            tags = spec.state_tags
+        for tag, extra in tags.items():
+            cfgs[(e, tag)] = apply_overrides(base, list(extra))
     clash = sorted(set(spec.varied_keys) & given)
     if clash:  # the tags would set it again, while meta.json recorded the user's value
         raise ConfigError(f"--set {', '.join(clash)}: {name} sets it itself in each of its cells "
-                          f"({', '.join(t for t in spec.tags if t)}); run another experiment "
+                          f"({', '.join(t for t in tags if t)}); run another experiment "
                           f"(table1) with that value")
-    cfgs = {}
-    for e in env_list:
-        base = apply_overrides(make_config(preset, e), overrides)
-        for tag, extra in spec.tags.items():
-            cfgs[(e, tag)] = apply_overrides(base, list(extra))
     if spec.state_only and any(c.model.encoder != "mlp" for c in cfgs.values()):
         raise ConfigError(f"{name} collects up to {max(SCALING_EPISODES)} episodes per env: run "
                           "it on the state track (--preset state, or --set model.encoder=mlp "
@@ -318,7 +332,7 @@ def plan(name: str, *, preset: str, runs: Path, envs: list[str] | None = None,
     if overrides:
         choices["overrides"] = overrides
     out = runs / "results" / suffixed(f"{name}-{preset}", choices)
-    return Plan(spec, preset, env_list, rows, seeds, overrides, cells, merge(jobs), out)
+    return Plan(spec, preset, env_list, rows, seeds, overrides, cells, merge(jobs), out, tags)
 
 
 def _protocol(p: Plan) -> dict:
@@ -430,7 +444,7 @@ def run(p: Plan, runs: Path, workers: int = 2, cluster=None) -> Path:
         experiment=p.spec.name, description=p.spec.description, table=p.spec.table,
         preset=p.preset,
         stage=p.spec.stage, rows=p.spec.rows_file, envs=p.envs, methods=p.methods,
-        seeds=p.seeds, tags={t: list(o) for t, o in p.spec.tags.items()},
+        seeds=p.seeds, tags={t: list(o) for t, o in p.tags.items()},
         overrides=p.overrides, protocol=_protocol(p), cells=cells, datasets=datasets,
         comparability=p.spec.comparability, checksums=checksums,
         demo_success=[f for d in datasets.values() for f in d.get("demo_success", [])],

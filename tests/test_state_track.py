@@ -221,6 +221,28 @@ def test_scaling_data_plans_three_datasets_at_one_step_budget(tmp_path):
         plan("scaling_data", preset="quick", runs=tmp_path)
 
 
+def test_scaling_on_the_state_track_trains_beyond_its_preset_budget(tmp_path):
+    """scaling on the state track: a quarter of, the same as and four times the state preset's
+    5,000 steps (the pixel axis stops at 3,200); the pixel axis elsewhere; either way a
+    ``--set train.max_steps`` is refused with the tags it names."""
+    from harness.config import ConfigError
+    from harness.experiments import plan
+
+    p = plan("scaling", preset="state", runs=tmp_path, envs=["pusht"])
+    assert set(p.tags) == {"steps1250", "steps5000", "steps20000"}
+    assert {c.cfg.train.max_steps for c in p.cells} == {1250, 5000, 20000}
+    assert {c.cfg.model.encoder for c in p.cells} == {"mlp"}
+    def trained(q):  # the model folders of a plan's RWM cells, by training seed
+        return {j.seed: j.folder for j in q.jobs if j.kind == "train" and j.method == "rwm"
+                and j.cfg.train.max_steps == 5000}
+    table1 = plan("table1", preset="state", runs=tmp_path, envs=["pusht"], methods=["rwm"])
+    assert trained(p) == trained(table1) != {}  # the 5,000-step point is Table 1's model
+    q = plan("scaling", preset="quick", runs=tmp_path, envs=["pusht"])
+    assert {c.cfg.train.max_steps for c in q.cells} == {400, 800, 1600, 3200}
+    with pytest.raises(ConfigError, match="steps1250, steps5000, steps20000"):
+        plan("scaling", preset="state", runs=tmp_path, overrides=["train.max_steps=10"])
+
+
 def test_scaling_table_and_figure_over_episodes(tmp_path):
     """The scaling table and figure read the data axis (``episodes``) like the steps axis."""
     from reports import figures, tables
