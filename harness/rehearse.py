@@ -96,6 +96,22 @@ class Cuts:
                               f"{self.eval_episodes}")
 
 
+STATE_CUTS = Cuts(episodes=50, steps=30, batches=(64, 128), eval_episodes=10)
+"""The cuts of a state-track experiment (``model.encoder=mlp``). Its units are cheap (an env
+step 0.1-4 ms render-free, an MLP step 30-100 ms), so the default cuts measure start-up, not
+the units: 2 TwoRoom episodes made its collection look 40x dearer than it is, and a step at
+batch 4 and 8 extrapolated to 128 twice its cost. 50 episodes (Cube: about 45 s), 30 steps at
+the preset's batch and half of it, and 10 evaluation episodes keep a rehearsal of every env
+within a few minutes."""
+
+
+def default_cuts(cfg) -> Cuts:
+    """The cuts of a rehearsal whose cells have config ``cfg``: :data:`STATE_CUTS` on the
+    state track, else ``Cuts()``."""
+    model = getattr(cfg, "model", None)
+    return STATE_CUTS if model is not None and model.encoder == "mlp" else Cuts()
+
+
 def cut_overrides(cfg, cuts: Cuts, batch: int) -> list[str]:
     """The overrides that cut a full cell's config ``cfg`` to its rehearsal (applied after the
     experiment's tags, so a tag's own count, such as scaling's ``train.max_steps``, is cut
@@ -519,19 +535,22 @@ def rehearsal_folder(runs: Path, name: str, preset: str) -> Path:
 
 def rehearse(name: str, *, preset: str, runs: Path, envs: list[str] | None = None,
              methods: list[str] | None = None, overrides: list[str] | tuple[str, ...] = (),
-             workers: int = 2, cuts: Cuts = Cuts(), cpu_cores: int | None = None,
+             workers: int = 2, cuts: Cuts | None = None, cpu_cores: int | None = None,
              assume: dict[str, float] | None = None, show: bool = True,
              reuse: bool = False) -> dict:
     """Rehearse experiment ``name`` (see the module docstring); print the table (``show``) and
     return the report, also written to ``<rehearsal folder>/rehearsal.json``. ``workers``: the
     stage processes the full run would use on this machine. ``reuse``: run nothing, predict
-    from the measurements of the last rehearsal (for other full-run counts: ``overrides``)."""
+    from the measurements of the last rehearsal (for other full-run counts: ``overrides``).
+    ``cuts``: :func:`default_cuts` of the experiment's cells if None."""
     from harness import scheduler
     from harness.experiments import plan
 
-    cuts.check()
     runs = Path(runs)
     p = plan(name, preset=preset, runs=runs, envs=envs, methods=methods, overrides=overrides)
+    if cuts is None:
+        cuts = default_cuts(p.cells[0].cfg) if p.cells else Cuts()
+    cuts.check()
     if p.spec.stage not in ("eval", "probe"):
         raise ConfigError(f"{name} has no rehearsal")
     folder = rehearsal_folder(runs, name, preset)

@@ -11,7 +11,15 @@ from pathlib import Path
 import pytest
 
 from harness.config import apply_overrides, make_config
-from harness.rehearse import Cuts, cut_overrides, predict_job, rehearse, schedule
+from harness.rehearse import (
+    STATE_CUTS,
+    Cuts,
+    cut_overrides,
+    default_cuts,
+    predict_job,
+    rehearse,
+    schedule,
+)
 from harness.scheduler import Job
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -106,6 +114,22 @@ def test_cuts_keep_sizes_and_cut_counts():
     assert (cut.train.batch_size, cut.eval.episodes, cut.eval.eval_seeds) == (4, 2, (0,))
     with pytest.raises(Exception, match="at least 2 training steps"):
         Cuts(steps=1).check()
+
+
+def test_state_track_rehearses_enough_units_to_measure_them():
+    """On the state track the default cuts would time start-up (2 episodes of render-free
+    physics, 3 MLP steps at batch 4 and 8): it rehearses 50 episodes, 30 steps at the preset's
+    batch and half of it, 10 evaluation episodes; every other preset keeps the default cuts."""
+    state = make_config("state", "tworoom")
+    assert default_cuts(state) == STATE_CUTS and STATE_CUTS.batches[-1] == state.train.batch_size
+    STATE_CUTS.check()
+    cut = apply_overrides(state, cut_overrides(state, default_cuts(state), 128))
+    assert (cut.model.encoder, cut.data.render, cut.data.episodes) == ("mlp", False, 50)
+    assert (cut.train.max_steps, cut.train.batch_size, cut.eval.episodes) == (30, 128, 10)
+    for preset in ("quick", "paper", "smoke"):
+        assert default_cuts(make_config(preset, "pusht")) == Cuts()
+    assert default_cuts(apply_overrides(make_config("quick", "pusht"), [
+        "model.encoder=mlp", "data.render=false"])) == STATE_CUTS
 
 
 def _harness(*args, runs):
