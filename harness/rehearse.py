@@ -107,9 +107,18 @@ within a few minutes."""
 
 def default_cuts(cfg) -> Cuts:
     """The cuts of a rehearsal whose cells have config ``cfg``: :data:`STATE_CUTS` on the
-    state track, else ``Cuts()``."""
+    state track; for the CNN (the quick and smoke presets) the default counts at the preset's
+    batch and a quarter of it, since its step is cheap (about 1 s at batch 64 on one core) and
+    a fit from batch 4 and 8 put the quick preset's RWM step at 0.37-0.78 s on four envs,
+    against 1.06 s measured at batch 64; else ``Cuts()``
+    (the paper preset's ViT: a step at batch 8 already costs seconds)."""
     model = getattr(cfg, "model", None)
-    return STATE_CUTS if model is not None and model.encoder == "mlp" else Cuts()
+    if model is not None and model.encoder == "mlp":
+        return STATE_CUTS
+    bs = cfg.train.batch_size if model is not None else 0
+    if model is not None and model.encoder == "cnn" and bs >= 16:
+        return Cuts(batches=(bs // 4, bs))
+    return Cuts()
 
 
 def cut_overrides(cfg, cuts: Cuts, batch: int) -> list[str]:
