@@ -109,8 +109,8 @@ def default_cuts(cfg) -> Cuts:
     """The cuts of a rehearsal whose cells have config ``cfg``: :data:`STATE_CUTS` on the
     state track; for the CNN (the quick and smoke presets) the default counts at the preset's
     batch and a quarter of it, since its step is cheap (about 1 s at batch 64 on one core) and
-    a fit from batch 4 and 8 put the quick preset's RWM step at 0.37-0.78 s on four envs,
-    against 1.06 s measured at batch 64; else ``Cuts()``
+    a fit from batch 4 and 8 put the quick preset's RWM step anywhere from 0.37 to 0.78 s on
+    four envs, against 0.60 s measured at batch 64; else ``Cuts()``
     (the paper preset's ViT: a step at batch 8 already costs seconds)."""
     model = getattr(cfg, "model", None)
     if model is not None and model.encoder == "mlp":

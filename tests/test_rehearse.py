@@ -127,7 +127,7 @@ def test_state_track_rehearses_enough_units_to_measure_them():
     assert (cut.model.encoder, cut.data.render, cut.data.episodes) == ("mlp", False, 50)
     assert (cut.train.max_steps, cut.train.batch_size, cut.eval.episodes) == (30, 128, 10)
     assert default_cuts(make_config("paper", "pusht")) == Cuts()  # the ViT at 224 px
-    # the CNN at its preset's batch and a quarter of it (quick: a fit from 4 and 8 was 2x off)
+    # the CNN at its preset's batch and a quarter of it (quick: a fit from 4 and 8 was noisy)
     assert default_cuts(make_config("quick", "pusht")) == Cuts(batches=(16, 64))
     assert default_cuts(make_config("smoke", "pusht")) == Cuts(batches=(4, 16))
     assert default_cuts(apply_overrides(make_config("quick", "pusht"), [
