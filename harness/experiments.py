@@ -156,6 +156,13 @@ class Experiment:
     table: str = "tagged"
     """The table the report draws from its rows (``reports.schema.TABLE_KINDS``)."""
 
+    def tags_for(self, cfg: AnyConfig) -> dict[str, tuple[str, ...]]:
+        """Its tags for cells whose base config is ``cfg``: ``state_tags`` on the state track
+        (``model.encoder=mlp``) where it has them, else ``tags``."""
+        if self.state_tags is not None and cfg.model.encoder == "mlp":
+            return self.state_tags
+        return self.tags
+
     @property
     def varied_keys(self) -> list[str]:
         """The config keys its tags set (``plan.h`` for the closed-loop interval)."""
@@ -301,9 +308,7 @@ def plan(name: str, *, preset: str, runs: Path, envs: list[str] | None = None,
     cfgs, tags = {}, spec.tags
     for e in env_list:
         base = apply_overrides(make_config(preset, e), overrides)
-        if spec.state_tags is not None and getattr(base, "model", None) is not None \
-                and base.model.encoder == "mlp":
-            tags = spec.state_tags
+        tags = spec.tags_for(base)
         for tag, extra in tags.items():
             cfgs[(e, tag)] = apply_overrides(base, list(extra))
     clash = sorted(set(spec.varied_keys) & given)

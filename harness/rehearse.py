@@ -112,12 +112,10 @@ def default_cuts(cfg) -> Cuts:
     a fit from batch 4 and 8 put the quick preset's RWM step anywhere from 0.37 to 0.78 s on
     four envs, against 0.60 s measured at batch 64; else ``Cuts()``
     (the paper preset's ViT: a step at batch 8 already costs seconds)."""
-    model = getattr(cfg, "model", None)
-    if model is not None and model.encoder == "mlp":
+    if cfg.model.encoder == "mlp":
         return STATE_CUTS
-    bs = cfg.train.batch_size if model is not None else 0
-    if model is not None and model.encoder == "cnn" and bs >= 16:
-        return Cuts(batches=(bs // 4, bs))
+    if cfg.model.encoder == "cnn" and cfg.train.batch_size >= 16:
+        return Cuts(batches=(cfg.train.batch_size // 4, cfg.train.batch_size))
     return Cuts()
 
 
