@@ -131,8 +131,19 @@ class Sim:
 
     # --- state -----------------------------------------------------------------------------
     def reset(self, init: int | None = None, state=None) -> dict:
-        """Start from LIBERO's init state number ``init`` (or a full ``state``)."""
+        """Start from LIBERO's init state number ``init`` (or a full ``state``).
+
+        An episode does not depend on the ones before it on this simulator: LIBERO's reset
+        places the fixtures (cabinet, stove, wine rack: bodies without a joint, so outside the
+        init state) anew with numpy's global generator, a few mm each time, so it is seeded by
+        the init state number first (LIBERO's ``env.seed``); and robosuite keeps the gripper's
+        integrated command (``format_action``) in the gripper model, which only a hard reset
+        rebuilds, so the last episode's closed gripper would close the fingers during this
+        one's settling steps: it starts at a fresh env's zero."""
+        self.env.seed(int(init) if state is None and init is not None else 0)
         self.env.reset()
+        for robot in self.env.env.robots:
+            robot.gripper.current_action = robot.gripper.current_action * 0.0
         s = self.init_states[int(init) % len(self.init_states)] if state is None else state
         self._obs = self.env.set_init_state(s)
         return self.observe()

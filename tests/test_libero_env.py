@@ -165,3 +165,35 @@ def test_env_contract_and_the_checker():
         assert ok and env.is_success()  # LIBERO's own checker of the BDDL goal
     finally:
         env.close()
+
+
+@pytest.mark.slow
+@needs_libero
+def test_an_episode_does_not_depend_on_the_ones_before_it():
+    """The same init state and actions give the same episode on a fresh simulator and on one
+    that ran another episode first (before: the fixtures moved by up to 9 mm per reset and a
+    closed gripper carried over, so outcomes depended on the order of the episodes)."""
+    push = np.array([0.5, 0.3, -0.2, 0, 0, 0, GRIP_CLOSE], np.float32)
+
+    def episode(env):
+        env.reset(options={"init": 4})
+        p = env.poses()
+        for _ in range(15):
+            env.advance(push)
+        return p, env.get_state().copy()
+
+    fresh = LiberoGoal(resolution=16, task=0)
+    try:
+        p1, s1 = episode(fresh)
+    finally:
+        fresh.close()
+    used = LiberoGoal(resolution=16, task=0)
+    try:
+        used.reset(options={"init": 3})
+        for _ in range(40):  # ends with the gripper closed, the arm elsewhere
+            used.advance(np.array([0.2, 0.2, -0.5, 0, 0, 0, GRIP_CLOSE], np.float32))
+        p2, s2 = episode(used)
+    finally:
+        used.close()
+    assert all(np.array_equal(np.asarray(p1[k]), np.asarray(p2[k])) for k in p1)
+    assert np.array_equal(s1, s2)
