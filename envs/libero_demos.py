@@ -73,11 +73,12 @@ def _collect_task(args) -> dict:
         ep = demo_episode(env, pol, rng, init=int(rng.integers(cfg.init_split)),
                           max_steps=cfg.max_steps, after=cfg.after_success,
                           render_every=cfg.render_every if cfg.render else 0)
-        if ep is None:
-            continue
-        ep["episode"][:] = task * 1000 + a
-        parts.append(ep)
-        lengths.append(len(ep["step"]) - 1)
+        if ep is not None:
+            ep["episode"][:] = task * 1000 + a
+            parts.append(ep)
+            lengths.append(len(ep["step"]) - 1)
+        atomic_write_text(_progress_path(path), json.dumps(
+            {"attempts": attempts, "succeeded": len(parts)}))
     env.close()
     facts = {"task": task, "name": TASKS[task], "attempts": attempts,
              "succeeded": len(parts), "lengths": lengths,
@@ -90,6 +91,26 @@ def _collect_task(args) -> dict:
 
     atomic_write_text(Path(path).with_suffix(".json"), json.dumps(done))  # resumable per task
     return done
+
+
+def _progress_path(path) -> Path:
+    """The running count of one task's attempts and demonstrations (read for the progress)."""
+    return Path(path).with_suffix(".progress.json")
+
+
+def _progress(partial: Path, cfg: LiberoDataConfig, results: dict[int, dict]) -> tuple[int, str]:
+    """(demonstrations so far, counting a finished task as complete; a line of counts)."""
+    done, attempts = 0, 0
+    for t in cfg.tasks:
+        if t in results:
+            done += cfg.demos_per_task
+            attempts += results[t]["facts"]["attempts"]
+            continue
+        c = read_json(_progress_path(partial / f"shard-{t:05d}.arrow"))
+        if isinstance(c, dict):
+            done += min(int(c.get("succeeded", 0)), cfg.demos_per_task)
+            attempts += int(c.get("attempts", 0))
+    return done, f"{len(results)}/{len(cfg.tasks)} tasks, {attempts} attempts"
 
 
 def _task_done(path: Path) -> dict | None:
@@ -145,7 +166,7 @@ def demo_episode(env: LiberoGoal, policy: LiberoScripted, rng, *, init: int, max
 def collect_demos(cfg: LiberoDataConfig, out: str | Path, *, progress=None) -> Path:
     """Collect the scripted demonstrations of ``cfg`` into the dataset folder ``out`` (the
     harness's Arrow format; a task with no successful demonstration has no shard)."""
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
     from multiprocessing import get_context
 
     from envs.dataset import MANIFEST, SCHEMA_VERSION, TrajectoryDataset, content_hash
@@ -164,23 +185,30 @@ def collect_demos(cfg: LiberoDataConfig, out: str | Path, *, progress=None) -> P
             results[t] = done
         else:
             jobs.append((t, cfg.model_dump(), str(path)))
-    if progress:
-        progress(len(results), len(cfg.tasks))
+    want = cfg.demos_per_task * len(cfg.tasks)
+
+    def report() -> None:
+        if progress:
+            done, line = _progress(partial, cfg, results)
+            progress(done, want, line)
+
+    report()
     t0 = time.perf_counter()
     if cfg.workers <= 1 or len(jobs) <= 1:
         for j in jobs:
             results[j[0]] = _collect_task(j)
-            if progress:
-                progress(len(results), len(cfg.tasks))
+            report()
     else:
         with ProcessPoolExecutor(min(cfg.workers, len(jobs)),
                                  mp_context=get_context("spawn")) as pool:
             try:
                 futs = {pool.submit(_collect_task, j): j[0] for j in jobs}
-                for f in as_completed(futs):
-                    results[futs[f]] = f.result()
-                    if progress:
-                        progress(len(results), len(cfg.tasks))
+                pending = set(futs)
+                while pending:  # the counts every few seconds, as the workers write them
+                    finished, pending = wait(pending, timeout=5, return_when=FIRST_COMPLETED)
+                    for f in finished:
+                        results[futs[f]] = f.result()
+                    report()
             except BaseException:
                 stop_workers(pool)
                 raise

@@ -101,9 +101,10 @@ def collect(cfg: AnyConfig, runs: Path) -> Path:
         if not is_done("collect", out):
             d = cfg.data
             if isinstance(cfg, LiberoConfig):
-                with Bar("collect libero_goal (scripted)", len(d.tasks)) as bar:
-                    collect_demos(d, out, progress=lambda done, total: bar.update(
-                        done, total, info="tasks"))
+                with Bar("collect libero_goal (scripted demonstrations)",
+                         d.demos_per_task * len(d.tasks)) as bar:
+                    collect_demos(d, out, progress=lambda done, total, info: bar.update(
+                        done, total, info=info))
                 return out
             with Bar(f"collect {cfg.env}", -(-d.episodes // d.episodes_per_shard)) as bar:
                 collect_dataset(cfg.env, d, out, progress=lambda done, total: bar.update(

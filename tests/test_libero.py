@@ -402,3 +402,18 @@ def test_table2_state_variant_end_to_end(tmp_path):
     (data,) = {c["dataset"] for c in meta["cells"].values()}
     ds = TrajectoryDataset(tmp_path / data)
     assert not ds.has_frames and ds.probe_state.shape[1] == 41
+
+
+def test_collection_progress_counts_demonstrations_as_the_workers_write_them(tmp_path):
+    """The collection's bar counts demonstrations (a finished task as complete, a running one
+    by its workers' counts), not only finished tasks (a task of the state preset takes
+    minutes)."""
+    from envs.files import atomic_write_text
+    from envs.libero_demos import LiberoDataConfig, _progress, _progress_path
+
+    cfg = LiberoDataConfig(tasks=(0, 1, 2), demos_per_task=5, attempts_per_task=9)
+    assert _progress(tmp_path, cfg, {}) == (0, "0/3 tasks, 0 attempts")
+    atomic_write_text(_progress_path(tmp_path / "shard-00001.arrow"),
+                      json.dumps({"attempts": 4, "succeeded": 3}))
+    done = {0: {"facts": {"attempts": 9, "succeeded": 2}}}  # gave up short of 5: complete
+    assert _progress(tmp_path, cfg, done) == (5 + 3, "1/3 tasks, 13 attempts")
