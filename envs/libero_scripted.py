@@ -12,7 +12,7 @@ import numpy as np
 from envs.base import CollectPolicy
 from envs.libero import GRIP_CLOSE, GRIP_OPEN, LiberoGoal
 
-SCRIPT_VERSION = 3
+SCRIPT_VERSION = 4
 """Version of :class:`LiberoScripted`'s plans (part of the demonstration dataset's key: a
 changed script collects anew)."""
 
@@ -39,16 +39,23 @@ FACE_MINUS_Y = np.array([-np.pi / 2, 0.0, 0.0])
 
 
 def _pick_place(obj: np.ndarray, target: np.ndarray, *, grasp_dz: float, grasp_dxy=(0.0, 0.0),
-                place_dz: float = 0.08, lift: float = 0.22, approach: float = 0.12
-                ) -> list[Waypoint]:
+                place_dz: float = 0.08, lift: float = 0.22, approach: float = 0.12,
+                carry_step: float = 0.0) -> list[Waypoint]:
+    """Grasp ``obj`` from above, lift, carry over ``target`` and set it down. ``carry_step``
+    (m) > 0: the carry over the table goes through waypoints this far apart, so the arm moves
+    it slowly (a bottle held by its neck swings out of the fingers at full speed)."""
     above = obj + np.array([grasp_dxy[0], grasp_dxy[1], approach])
     grasp = obj + np.array([grasp_dxy[0], grasp_dxy[1], grasp_dz])
     high = max(obj[2] + 0.15, target[2] + lift)
     carry = np.array([grasp[0], grasp[1], high])
     over = np.array([target[0] + grasp_dxy[0], target[1] + grasp_dxy[1], high])
     down = np.array([over[0], over[1], target[2] + place_dz])
+    path = [over]
+    if carry_step > 0:
+        n = max(1, int(np.ceil(np.linalg.norm(over - carry) / carry_step)))
+        path = [carry + (over - carry) * (i / n) for i in range(1, n + 1)]
     return [(above, GRIP_OPEN, 0), (grasp, GRIP_OPEN, 0), (grasp, GRIP_CLOSE, 12),
-            (carry, GRIP_CLOSE, 0), (over, GRIP_CLOSE, 0), (down, GRIP_CLOSE, 0),
+            (carry, GRIP_CLOSE, 0), *[(w, GRIP_CLOSE, 0) for w in path], (down, GRIP_CLOSE, 0),
             (down, GRIP_OPEN, 10), (down + np.array([0, 0, 0.12]), GRIP_OPEN, 0)]
 
 
@@ -154,8 +161,11 @@ def task_waypoints(task: int, p: dict) -> list[Waypoint]:
         return _pick_place(bowl, _site(p, "flat_stove_1_cook_region"), grasp_dz=0.01,
                            grasp_dxy=rim, place_dz=0.1)
     if task == 2:
-        return _pick_place(bottle, _site(p, "wooden_cabinet_1_top_side"), grasp_dz=0.05,
-                           place_dz=0.12, lift=0.14, approach=0.2)
+        # On(bottle, wooden_cabinet_1_top_side): held by the neck as in T9 (grasped at 5 cm
+        # the hand ran into the bottle and the grasp slipped, 20/25 without noise, 10/25 with
+        # it), set down with its base 2 cm above the cabinet's top
+        return _pick_place(bottle, _site(p, "wooden_cabinet_1_top_side"), grasp_dz=0.115,
+                           place_dz=0.135, lift=0.17, approach=0.2, carry_step=0.03)
     if task == 4:
         return _pick_place(bowl, _site(p, "wooden_cabinet_1_top_side"), grasp_dz=0.01,
                            grasp_dxy=rim, place_dz=0.08, lift=0.12)

@@ -77,7 +77,7 @@ def test_plate_plan_pinches_the_rim_and_grasps_again_if_it_slips():
     from envs.libero import GRIP_CLOSE, GRIP_OPEN
     from envs.libero_scripted import PLATE_RIM, SCRIPT_VERSION, task_waypoints
 
-    assert SCRIPT_VERSION == 3
+    assert SCRIPT_VERSION == 4
     p = _plate_poses()
     plan = task_waypoints(5, p)
     assert [w[1] for w in plan[:4]] == [GRIP_OPEN, GRIP_OPEN, GRIP_CLOSE, GRIP_CLOSE]
@@ -99,14 +99,38 @@ def test_plate_plan_pinches_the_rim_and_grasps_again_if_it_slips():
     assert n == 3  # after the third slip it goes on with the carry
 
 
+def test_bottle_to_the_cabinet_is_held_by_the_neck_and_carried_slowly():
+    """T2's plan (SCRIPT_VERSION 4; no simulator): grasped 11.5 cm up the bottle (its neck, the
+    palm clear of its top at 16 cm), lifted above the cabinet and carried over it through
+    waypoints at most 3 cm apart (at full speed the bottle swung out of the fingers: 20/25
+    without noise, 11/25 with it, under version 3)."""
+    import numpy as np
+
+    from envs.libero import GRIP_CLOSE
+    from envs.libero_scripted import task_waypoints
+
+    p = _plate_poses()
+    p["site:wooden_cabinet_1_top_side"] = np.array([0.027, -0.264, 1.127])
+    plan = task_waypoints(2, p)
+    assert all(not callable(w) for w in plan)
+    grasp = plan[2]
+    assert grasp[1] == GRIP_CLOSE and abs(grasp[0][2] - (0.899 + 0.115)) < 1e-9
+    carried = [w[0] for w in plan[3:] if w[1] == GRIP_CLOSE]
+    steps = np.linalg.norm(np.diff(np.array(carried[:-1]), axis=0), axis=1)
+    assert len(carried) > 5 and steps.max() <= 0.03 + 1e-9
+    np.testing.assert_allclose(carried[-1][:2], [0.027, -0.264])  # set down over the site
+    assert carried[-1][2] - 0.115 > 1.127  # the base above the cabinet's top
+
+
 @pytest.mark.slow
 @needs_libero
-@pytest.mark.parametrize("task, init", [(0, 0), (0, 1), (3, 0), (5, 0), (5, 1), (7, 0), (7, 1),
-                                        (9, 0)])
+@pytest.mark.parametrize("task, init", [(0, 0), (0, 1), (2, 2), (2, 16), (3, 0), (5, 0), (5, 1),
+                                        (7, 0), (7, 1), (9, 0)])
 def test_repaired_experts_succeed(task, init):
     """The repaired strategies (SCRIPT_VERSION 2: drawers with a pitched gripper, the bowl set
     aside before the top drawer opens, the stove knob grasped and turned; 3: the plate carried
-    by its rim) from LIBERO's init states, without noise."""
+    by its rim; 4: the bottle to the cabinet by its neck, slowly; T2 init 2 and 16 failed
+    under version 3) from LIBERO's init states, without noise."""
     from envs.libero import LiberoGoal
     from envs.libero_demos import expert_episode
 
