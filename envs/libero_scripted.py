@@ -12,7 +12,7 @@ import numpy as np
 from envs.base import CollectPolicy
 from envs.libero import GRIP_CLOSE, GRIP_OPEN, LiberoGoal
 
-SCRIPT_VERSION = 5
+SCRIPT_VERSION = 4
 """Version of :class:`LiberoScripted`'s plans (part of the demonstration dataset's key: a
 changed script collects anew)."""
 
@@ -40,12 +40,10 @@ FACE_MINUS_Y = np.array([-np.pi / 2, 0.0, 0.0])
 
 def _pick_place(obj: np.ndarray, target: np.ndarray, *, grasp_dz: float, grasp_dxy=(0.0, 0.0),
                 place_dz: float = 0.08, lift: float = 0.22, approach: float = 0.12,
-                carry_step: float = 0.0, press: float = 0.0) -> list[Waypoint]:
+                carry_step: float = 0.0) -> list[Waypoint]:
     """Grasp ``obj`` from above, lift, carry over ``target`` and set it down. ``carry_step``
     (m) > 0: the carry over the table goes through waypoints this far apart, so the arm moves
-    it slowly (a bottle held by its neck swings out of the fingers at full speed). ``press``
-    (m): the fingers close while the eef is driven this far below the grasp point, so they
-    close pressed onto the object (a bowl's rim) rather than wherever the arm settled."""
+    it slowly (a bottle held by its neck swings out of the fingers at full speed)."""
     above = obj + np.array([grasp_dxy[0], grasp_dxy[1], approach])
     grasp = obj + np.array([grasp_dxy[0], grasp_dxy[1], grasp_dz])
     high = max(obj[2] + 0.15, target[2] + lift)
@@ -56,8 +54,7 @@ def _pick_place(obj: np.ndarray, target: np.ndarray, *, grasp_dz: float, grasp_d
     if carry_step > 0:
         n = max(1, int(np.ceil(np.linalg.norm(over - carry) / carry_step)))
         path = [carry + (over - carry) * (i / n) for i in range(1, n + 1)]
-    closing = grasp - np.array([0.0, 0.0, press])
-    return [(above, GRIP_OPEN, 0), (grasp, GRIP_OPEN, 0), (closing, GRIP_CLOSE, 12),
+    return [(above, GRIP_OPEN, 0), (grasp, GRIP_OPEN, 0), (grasp, GRIP_CLOSE, 12),
             (carry, GRIP_CLOSE, 0), *[(w, GRIP_CLOSE, 0) for w in path], (down, GRIP_CLOSE, 0),
             (down, GRIP_OPEN, 10), (down + np.array([0, 0, 0.12]), GRIP_OPEN, 0)]
 
@@ -90,11 +87,6 @@ def _open_drawer(p: dict, level: str) -> list[Waypoint]:
             (pulled + np.array([0.0, 0.05, 0.0]), GRIP_OPEN, 0, FACE_MINUS_Y),
             (pulled + np.array([0.0, 0.05, 0.08]), GRIP_OPEN, 0, DOWN)]
 
-
-RIM_PRESS = 0.02
-"""A bowl's rim is pinched with the eef driven 2 cm below the grasp point while the fingers
-close (the arm stops on the bowl, 5-9 mm lower than where it settled at the grasp point): closed
-where the arm settled, the pinch slipped on 2-4 init states of 25 (T3, T4)."""
 
 PLATE_RIM = 0.06
 """Where the fingers close on the plate's rim: this far from its centre along +y. The plate
@@ -157,22 +149,17 @@ def task_waypoints(task: int, p: dict) -> list[Waypoint]:
         # of the cream cheese and the stove); the last pick reads the poses again once the
         # drawer is open
         aside = np.array([-0.105, 0.07, bowl[2]])
-        if abs(cheese[1] - aside[1]) < 0.11:
-            # set down further from the robot's side of the cheese if it stands near the spot:
-            # the fingers (along y, to +y of the bowl for the rim) then pushed the cheese
-            # instead of pinching the rim at the second pick (T3 init 9)
-            aside[0] = min(aside[0], cheese[0] - 0.085)
 
         def into_drawer(q: dict) -> list[Waypoint]:
             return _pick_place(_body(q, "akita_black_bowl_1"),
                                _site(q, "wooden_cabinet_1_top_region"), grasp_dz=0.01,
-                               grasp_dxy=rim, press=RIM_PRESS, place_dz=0.03, lift=0.1)
-        return (_pick_place(bowl, aside, grasp_dz=0.01, grasp_dxy=rim, press=RIM_PRESS,
-                            place_dz=0.04, lift=0.08)
+                               grasp_dxy=rim, place_dz=0.03, lift=0.1)
+        return (_pick_place(bowl, aside, grasp_dz=0.01, grasp_dxy=rim, place_dz=0.04,
+                            lift=0.08)
                 + _open_drawer(p, "top") + [into_drawer])
     if task == 1:
         return _pick_place(bowl, _site(p, "flat_stove_1_cook_region"), grasp_dz=0.01,
-                           grasp_dxy=rim, press=RIM_PRESS, place_dz=0.1)
+                           grasp_dxy=rim, place_dz=0.1)
     if task == 2:
         # On(bottle, wooden_cabinet_1_top_side): held by the neck as in T9 (grasped at 5 cm
         # the hand ran into the bottle and the grasp slipped, 20/25 without noise, 10/25 with
@@ -181,7 +168,7 @@ def task_waypoints(task: int, p: dict) -> list[Waypoint]:
                            place_dz=0.135, lift=0.17, approach=0.2, carry_step=0.03)
     if task == 4:
         return _pick_place(bowl, _site(p, "wooden_cabinet_1_top_side"), grasp_dz=0.01,
-                           grasp_dxy=rim, press=RIM_PRESS, place_dz=0.08, lift=0.12)
+                           grasp_dxy=rim, place_dz=0.08, lift=0.12)
     if task == 5:
         return _plate_by_rim(p)
     if task == 6:
@@ -199,8 +186,7 @@ def task_waypoints(task: int, p: dict) -> list[Waypoint]:
         return [(up, GRIP_OPEN, 0, yaw0), (at, GRIP_OPEN, 0, yaw0), (at, GRIP_CLOSE, 12, yaw0),
                 (at, GRIP_CLOSE, 10, yaw1), (at, GRIP_OPEN, 8, yaw1), (up, GRIP_OPEN, 0, yaw1)]
     if task == 8:
-        return _pick_place(bowl, plate, grasp_dz=0.01, grasp_dxy=rim, press=RIM_PRESS,
-                           place_dz=0.08)
+        return _pick_place(bowl, plate, grasp_dz=0.01, grasp_dxy=rim, place_dz=0.08)
     if task == 9:
         # On(bottle, wine_rack_1_top_region): the bottle's base in a slanted slot just above the
         # rack's top front bar (the site's box, tilted with the rack). The bottle is 16 cm tall,

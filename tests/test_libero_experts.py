@@ -77,7 +77,7 @@ def test_plate_plan_pinches_the_rim_and_grasps_again_if_it_slips():
     from envs.libero import GRIP_CLOSE, GRIP_OPEN
     from envs.libero_scripted import PLATE_RIM, SCRIPT_VERSION, task_waypoints
 
-    assert SCRIPT_VERSION == 5
+    assert SCRIPT_VERSION == 4
     p = _plate_poses()
     plan = task_waypoints(5, p)
     assert [w[1] for w in plan[:4]] == [GRIP_OPEN, GRIP_OPEN, GRIP_CLOSE, GRIP_CLOSE]
