@@ -238,8 +238,10 @@ def _libero_sections(preset: str) -> dict[str, dict[str, Any]]:
                               precision="32-true", num_workers=0),
                 "eval": dict(episodes=5, max_steps=500, train_seeds=(0,))}
     if preset == "state":  # the state variant: qpos through an MLP, no frame drawn; 2 CPU cores
+        # give up on a task only after 10 attempts without a success: after 3 (the default)
+        # T3, which the script solves 72-80 % of the time with noise, was dropped once (0/3)
         return {"data": dict(attempts_per_task=80, demos_per_task=50, max_steps=500,
-                             render=False, workers=2),
+                             give_up_after=10, render=False, workers=2),
                 "model": dict(encoder="mlp", latent_dim=64, mlp_hidden=256, mlp_layers=2),
                 "train": dict(max_steps=3000, batch_size=128, val_every=1000, lr=5e-4,
                               precision="32-true", num_workers=0),
