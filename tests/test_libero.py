@@ -185,6 +185,8 @@ def test_presets_and_overrides():
     state = make_config("state", "libero_goal")  # the state variant: no frame drawn or read
     assert state.model.encoder == "mlp" and not state.data.render
     assert state.data.demos_per_task == 50 and state.eval.train_seeds == (0, 42, 3072)
+    # a task solved 3 times in 4 is not given up after a few unlucky attempts (T3 was, at 0/3)
+    assert state.data.give_up_after == 10 and quick.data.give_up_after == 3
     assert state.train.precision == quick.train.precision == "32-true"
 
 
