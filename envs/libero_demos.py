@@ -194,7 +194,7 @@ def collect_demos(cfg: LiberoDataConfig, out: str | Path, *, progress=None) -> P
 
     report()
     t0 = time.perf_counter()
-    if cfg.workers <= 1 or len(jobs) <= 1:
+    if cfg.workers <= 1 or not jobs:  # in this process (the bar moves per task only)
         for j in jobs:
             results[j[0]] = _collect_task(j)
             report()
