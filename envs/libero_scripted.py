@@ -162,7 +162,7 @@ def task_waypoints(task: int, p: dict) -> list[Waypoint]:
                            grasp_dxy=rim, place_dz=0.1)
     if task == 2:
         # On(bottle, wooden_cabinet_1_top_side): held by the neck as in T9 (grasped at 5 cm
-        # the hand ran into the bottle and the grasp slipped, 20/25 without noise, 10/25 with
+        # the hand ran into the bottle and the grasp slipped, 20/25 without noise, 11/25 with
         # it), set down with its base 2 cm above the cabinet's top
         return _pick_place(bottle, _site(p, "wooden_cabinet_1_top_side"), grasp_dz=0.115,
                            place_dz=0.135, lift=0.17, approach=0.2, carry_step=0.03)
