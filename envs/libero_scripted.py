@@ -12,7 +12,7 @@ import numpy as np
 from envs.base import CollectPolicy
 from envs.libero import GRIP_CLOSE, GRIP_OPEN, LiberoGoal
 
-SCRIPT_VERSION = 4
+SCRIPT_VERSION = 5
 """Version of :class:`LiberoScripted`'s plans (part of the demonstration dataset's key: a
 changed script collects anew)."""
 
@@ -57,6 +57,32 @@ def _pick_place(obj: np.ndarray, target: np.ndarray, *, grasp_dz: float, grasp_d
     return [(above, GRIP_OPEN, 0), (grasp, GRIP_OPEN, 0), (grasp, GRIP_CLOSE, 12),
             (carry, GRIP_CLOSE, 0), *[(w, GRIP_CLOSE, 0) for w in path], (down, GRIP_CLOSE, 0),
             (down, GRIP_OPEN, 10), (down + np.array([0, 0, 0.12]), GRIP_OPEN, 0)]
+
+
+BOWL = "akita_black_bowl_1"
+
+LIFTED = 0.03
+"""An object is held after the lift if it rose at least this far (m) above where it stood."""
+
+
+def _pick_place_retry(p: dict, name: str, target: np.ndarray, *, tries: int = 3,
+                      **kw) -> list[Waypoint]:
+    """:func:`_pick_place` of the body ``name`` that looks, once lifted, whether the object came
+    up: a pinch that slipped (the bowl's rim out of the fingers during the lift, T3 and T4's
+    failures without noise) is let go and tried again from the object's pose then, ``tries``
+    times in all. A lift that holds goes on with the same waypoints as without the check."""
+
+    def attempt(q: dict, n: int) -> list[Waypoint]:
+        obj = _body(q, name)
+        plan = _pick_place(obj, target, **kw)
+
+        def check(r: dict) -> list[Waypoint]:
+            if _body(r, name)[2] > obj[2] + LIFTED or n >= tries:
+                return plan[4:]
+            return [(np.asarray(r["eef"], np.float64), GRIP_OPEN, 8),
+                    lambda s: attempt(s, n + 1)]
+        return plan[:4] + [check]  # above, grasp, close, lifted: then the check
+    return attempt(p, 1)
 
 
 HANDLE_Z = {"top": 0.18393, "middle": 0.11041, "bottom": 0.04114}
@@ -137,7 +163,7 @@ def _plate_by_rim(p: dict, tries: int = 3) -> list[Waypoint]:
 
 def task_waypoints(task: int, p: dict) -> list[Waypoint]:
     """The scripted plan of one task from the current poses (empty: no script)."""
-    bowl, cheese = _body(p, "akita_black_bowl_1"), _body(p, "cream_cheese_1")
+    bowl, cheese = _body(p, BOWL), _body(p, "cream_cheese_1")
     bottle, plate = _body(p, "wine_bottle_1"), _body(p, "plate_1")
     rim = (0.0, 0.045)  # grasp the bowl by its rim, on the robot's side of it
     if task == 0:
@@ -147,19 +173,19 @@ def task_waypoints(task: int, p: dict) -> list[Waypoint]:
         # with the drawer. The open drawer would hang over the bowl (the gripper cannot reach
         # its rim under it), so the bowl is first set down at a free spot 7 cm along +y (clear
         # of the cream cheese and the stove); the last pick reads the poses again once the
-        # drawer is open
+        # drawer is open, and carries the bowl 16 cm above the drawer's region (at 10 cm the
+        # hanging bowl ran into the open drawer's front and pushed it shut)
         aside = np.array([-0.105, 0.07, bowl[2]])
 
         def into_drawer(q: dict) -> list[Waypoint]:
-            return _pick_place(_body(q, "akita_black_bowl_1"),
-                               _site(q, "wooden_cabinet_1_top_region"), grasp_dz=0.01,
-                               grasp_dxy=rim, place_dz=0.03, lift=0.1)
-        return (_pick_place(bowl, aside, grasp_dz=0.01, grasp_dxy=rim, place_dz=0.04,
-                            lift=0.08)
+            return _pick_place_retry(q, BOWL, _site(q, "wooden_cabinet_1_top_region"),
+                                     grasp_dz=0.01, grasp_dxy=rim, place_dz=0.03, lift=0.16)
+        return (_pick_place_retry(p, BOWL, aside, grasp_dz=0.01, grasp_dxy=rim, place_dz=0.04,
+                                  lift=0.08)
                 + _open_drawer(p, "top") + [into_drawer])
     if task == 1:
-        return _pick_place(bowl, _site(p, "flat_stove_1_cook_region"), grasp_dz=0.01,
-                           grasp_dxy=rim, place_dz=0.1)
+        return _pick_place_retry(p, BOWL, _site(p, "flat_stove_1_cook_region"), grasp_dz=0.01,
+                                 grasp_dxy=rim, place_dz=0.1)
     if task == 2:
         # On(bottle, wooden_cabinet_1_top_side): held by the neck as in T9 (grasped at 5 cm
         # the hand ran into the bottle and the grasp slipped, 20/25 without noise, 11/25 with
@@ -167,8 +193,8 @@ def task_waypoints(task: int, p: dict) -> list[Waypoint]:
         return _pick_place(bottle, _site(p, "wooden_cabinet_1_top_side"), grasp_dz=0.115,
                            place_dz=0.135, lift=0.17, approach=0.2, carry_step=0.03)
     if task == 4:
-        return _pick_place(bowl, _site(p, "wooden_cabinet_1_top_side"), grasp_dz=0.01,
-                           grasp_dxy=rim, place_dz=0.08, lift=0.12)
+        return _pick_place_retry(p, BOWL, _site(p, "wooden_cabinet_1_top_side"), grasp_dz=0.01,
+                                 grasp_dxy=rim, place_dz=0.08, lift=0.12)
     if task == 5:
         return _plate_by_rim(p)
     if task == 6:
@@ -186,7 +212,7 @@ def task_waypoints(task: int, p: dict) -> list[Waypoint]:
         return [(up, GRIP_OPEN, 0, yaw0), (at, GRIP_OPEN, 0, yaw0), (at, GRIP_CLOSE, 12, yaw0),
                 (at, GRIP_CLOSE, 10, yaw1), (at, GRIP_OPEN, 8, yaw1), (up, GRIP_OPEN, 0, yaw1)]
     if task == 8:
-        return _pick_place(bowl, plate, grasp_dz=0.01, grasp_dxy=rim, place_dz=0.08)
+        return _pick_place_retry(p, BOWL, plate, grasp_dz=0.01, grasp_dxy=rim, place_dz=0.08)
     if task == 9:
         # On(bottle, wine_rack_1_top_region): the bottle's base in a slanted slot just above the
         # rack's top front bar (the site's box, tilted with the rack). The bottle is 16 cm tall,

@@ -77,7 +77,7 @@ def test_plate_plan_pinches_the_rim_and_grasps_again_if_it_slips():
     from envs.libero import GRIP_CLOSE, GRIP_OPEN
     from envs.libero_scripted import PLATE_RIM, SCRIPT_VERSION, task_waypoints
 
-    assert SCRIPT_VERSION == 4
+    assert SCRIPT_VERSION == 5
     p = _plate_poses()
     plan = task_waypoints(5, p)
     assert [w[1] for w in plan[:4]] == [GRIP_OPEN, GRIP_OPEN, GRIP_CLOSE, GRIP_CLOSE]
@@ -122,15 +122,71 @@ def test_bottle_to_the_cabinet_is_held_by_the_neck_and_carried_slowly():
     assert carried[-1][2] - 0.115 > 1.127  # the base above the cabinet's top
 
 
+def test_a_bowl_pinch_that_slips_is_tried_again_and_the_drawer_is_cleared():
+    """The bowl's rim pinch (T1, T3, T4, T8; SCRIPT_VERSION 5; no simulator): after the lift the
+    plan goes on with the same waypoints as a plain pick-and-place if the bowl came up, else
+    lets go and grasps again from the bowl's pose then, 3 tries in all; T3 carries the bowl
+    16 cm above the open drawer's region (at 10 cm the hanging bowl pushed the drawer shut:
+    init states 16, 20 and 23 failed without noise)."""
+    import numpy as np
+
+    from envs.libero import GRIP_CLOSE, GRIP_OPEN
+    from envs.libero_scripted import BOWL, LIFTED, _pick_place, task_waypoints
+
+    p = _plate_poses()
+    p["site:wooden_cabinet_1_top_side"] = np.array([0.027, -0.264, 1.127])
+    bowl = p[f"body:{BOWL}_main"]
+
+    def at(z: float) -> dict:
+        return {**p, f"body:{BOWL}_main": bowl + np.array([0.0, 0.0, z]),
+                "eef": np.array([-0.075, 0.034, 1.25])}
+
+    plan = task_waypoints(4, p)
+    plain = _pick_place(bowl, p["site:wooden_cabinet_1_top_side"], grasp_dz=0.01,
+                        grasp_dxy=(0.0, 0.045), place_dz=0.08, lift=0.12)
+    assert [w[1] for w in plan[:4]] == [GRIP_OPEN, GRIP_OPEN, GRIP_CLOSE, GRIP_CLOSE]
+    assert callable(plan[4]) and len(plan) == 5
+    for w, v in zip(plan[:4], plain[:4]):
+        np.testing.assert_allclose(w[0], v[0])
+    rest = plan[4](at(LIFTED + 0.01))  # came up: the plain plan's carry and place
+    assert len(rest) == len(plain) - 4
+    for w, v in zip(rest, plain[4:]):
+        np.testing.assert_allclose(w[0], v[0])
+        assert w[1:] == v[1:]
+    n, stage = 1, plan[4]
+    while True:
+        out = stage(at(0.0))  # slipped: the bowl still on the table
+        if all(not callable(w) for w in out):
+            break
+        assert out[0][1] == GRIP_OPEN and out[0][2] > 0 and callable(out[-1])
+        np.testing.assert_allclose(out[0][0], at(0.0)["eef"])  # let go where the arm is
+        stage = out[-1](at(0.0))[-1]
+        n += 1
+    assert n == 3
+
+    p["site:wooden_cabinet_1_top_region"] = np.array([0.036, -0.085, 1.091])
+    p["body:wooden_cabinet_1_main"] = np.array([0.04, -0.234, 0.905])
+    p["body:wooden_cabinet_1_cabinet_top"] = np.array([0.04, -0.2, 1.0])
+    last = task_waypoints(3, p)[-1]  # the pick into the drawer, planned once it is open
+    assert callable(last)
+    into = last(at(0.0))
+    carried = [w[0] for w in into[:4]] + [w[0] for w in into[4](at(0.1))]
+    over = [c for c in carried if abs(c[1] - (-0.085 + 0.045)) < 1e-9]  # the grip over it
+    assert len(over) >= 2 and min(c[2] for c in over) >= 1.091 + 0.03 - 1e-9
+    assert max(c[2] for c in carried) >= 1.091 + 0.16 - 1e-9
+
+
 @pytest.mark.slow
 @needs_libero
-@pytest.mark.parametrize("task, init", [(0, 0), (0, 1), (2, 2), (2, 16), (3, 0), (5, 0), (5, 1),
+@pytest.mark.parametrize("task, init", [(0, 0), (0, 1), (2, 2), (2, 16), (3, 0), (3, 16), (3, 20), (5, 0), (5, 1),
                                         (7, 0), (7, 1), (9, 0)])
 def test_repaired_experts_succeed(task, init):
     """The repaired strategies (SCRIPT_VERSION 2: drawers with a pitched gripper, the bowl set
     aside before the top drawer opens, the stove knob grasped and turned; 3: the plate carried
     by its rim; 4: the bottle to the cabinet by its neck, slowly; T2 init 2 and 16 failed
-    under version 3) from LIBERO's init states, without noise."""
+    under version 3; 5: the bowl's pinch tried again if it slips, T3's bowl carried high over
+    the open drawer, init 16 and 20 failed under version 4) from LIBERO's init states, without
+    noise."""
     from envs.libero import LiberoGoal
     from envs.libero_demos import expert_episode
 
