@@ -146,11 +146,17 @@ def model_key(cfg: AnyConfig, method: str, seed: int) -> dict:
 
 def eval_key(cfg: AnyConfig, method: str, seed: int) -> dict:
     """The model's key (a reference row: the data key and frame skip), the ``plan`` fields the
-    method reads and the protocol fields (LIBERO-Goal: and the init states it draws from)."""
+    method reads and the protocol fields (LIBERO-Goal: and the init states it draws from; its
+    reference rows read no demonstration: the floors are keyed by the env alone, the scripted
+    ceiling by the script's version, so new demonstrations do not evaluate them again)."""
     if isinstance(cfg, LiberoConfig):
         ev = {k: v for k, v in to_dict(cfg.eval).items() if k != "train_seeds"}
-        model = model_key(cfg, method, seed) if method in LIBERO_METHODS else \
-            {"data": data_key(cfg), "method": method, "frame_skip": cfg.model.frame_skip}
+        if method in LIBERO_METHODS:
+            model = model_key(cfg, method, seed)
+        else:
+            model = {"env": cfg.env, "method": method}
+            if method == "scripted":
+                model["script"] = SCRIPT_VERSION
         return {"model": model, "eval": ev, "init_split": cfg.data.init_split}
     if method in REFERENCES or method == EXTERNAL:
         model = {"data": data_key(cfg), "method": method, "frame_skip": cfg.model.frame_skip}

@@ -258,6 +258,33 @@ def test_keys_change_only_what_they_should(tmp_path):
     assert dataset_dir(norender, tmp_path) != dataset_dir(base, tmp_path)
 
 
+def test_reference_rows_are_not_evaluated_again_for_new_demonstrations(tmp_path, monkeypatch):
+    """The floors read neither the demonstrations nor the script, the scripted ceiling only the
+    script: new demonstrations (another count, the state variant, a new script version) keep
+    their evaluations; the learned rows' change with them."""
+    import harness.runs as runs
+    from harness.config import apply_overrides, make_config
+    from harness.runs import dataset_dir, eval_dir
+
+    base = make_config("quick", "libero_goal")
+    more = apply_overrides(base, ["data.demos_per_task=50", "data.render=false",
+                                  "model.encoder=mlp"])
+    assert dataset_dir(more, tmp_path) != dataset_dir(base, tmp_path)
+    for ref in ("random", "noop", "scripted"):
+        assert eval_dir(more, ref, 0, tmp_path) == eval_dir(base, ref, 0, tmp_path)
+    assert eval_dir(more, "rwm_libero", 0, tmp_path) != eval_dir(base, "rwm_libero", 0, tmp_path)
+    assert eval_dir(base, "random", 0, tmp_path) != eval_dir(base, "noop", 0, tmp_path)
+    old = {m: eval_dir(base, m, 0, tmp_path) for m in ("random", "noop", "scripted")}
+    demos = dataset_dir(base, tmp_path)
+    monkeypatch.setattr(runs, "SCRIPT_VERSION", runs.SCRIPT_VERSION + 1)
+    assert dataset_dir(base, tmp_path) != demos
+    assert eval_dir(base, "scripted", 0, tmp_path) != old["scripted"]
+    assert eval_dir(base, "random", 0, tmp_path) == old["random"]
+    assert eval_dir(base, "noop", 0, tmp_path) == old["noop"]
+    shorter = apply_overrides(base, ["eval.max_steps=100"])  # the protocol still keys them
+    assert eval_dir(shorter, "random", 0, tmp_path) != old["random"]
+
+
 def test_table2_is_an_experiment_with_floors_and_a_ceiling(tmp_path):
     from envs.config import ConfigError
     from harness.experiments import NOT_COMPARABLE, experiment, plan
