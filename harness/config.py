@@ -229,21 +229,24 @@ def _libero_sections(preset: str) -> dict[str, dict[str, Any]]:
         return out
     if preset == "quick":  # 2 CPU cores, about an hour
         # fp32: bf16 autocast is emulated on a CPU without AVX512-BF16 (Table 1's quick preset)
-        # 500 steps: the scripted T3 (open the top drawer, then put the bowl inside) takes
-        # about 390-450 (docs/libero.md); an episode ends 10 steps after its success anyway
-        return {"data": dict(attempts_per_task=10, demos_per_task=8, max_steps=500,
+        # 600 steps (LIBERO's limit) to collect and evaluate: the scripted T3 (open the top
+        # drawer, then put the bowl inside) takes 394-590 (docs/libero.md); an episode ends 10
+        # steps after its success anyway
+        return {"data": dict(attempts_per_task=10, demos_per_task=8, max_steps=600,
                              resolution=64, workers=2),
                 "model": dict(latent_dim=64, cnn_width=16),
                 "train": dict(max_steps=1000, batch_size=48, val_every=500, lr=5e-4,
                               precision="32-true", num_workers=0),
-                "eval": dict(episodes=5, max_steps=500, train_seeds=(0,))}
+                "eval": dict(episodes=5, max_steps=600, train_seeds=(0,))}
     if preset == "state":  # the state variant: qpos through an MLP, no frame drawn; 2 CPU cores
         # give up on a task only after 10 attempts without a success: after 3 (the default)
-        # T3, which the script solves 72-80 % of the time with noise, was dropped once (0/3)
-        return {"data": dict(attempts_per_task=80, demos_per_task=50, max_steps=500,
+        # T3, which the script solves 72-80 % of the time with noise, was dropped once (0/3).
+        # 12,000 steps: at 3,000 both policies were under-trained (validation still falling,
+        # BC 28 % mean success; docs/libero.md, the steps axis)
+        return {"data": dict(attempts_per_task=80, demos_per_task=50, max_steps=600,
                              give_up_after=10, render=False, workers=2),
                 "model": dict(encoder="mlp", latent_dim=64, mlp_hidden=256, mlp_layers=2),
-                "train": dict(max_steps=3000, batch_size=128, val_every=1000, lr=5e-4,
+                "train": dict(max_steps=12000, batch_size=128, val_every=1000, lr=5e-4,
                               precision="32-true", num_workers=0),
                 "eval": dict(episodes=10, max_steps=600, train_seeds=PAPER_TRAIN_SEEDS)}
     if preset == "paper":  # GPUs: ViT-Small, 50 episodes x 600 steps per task, 3 training seeds

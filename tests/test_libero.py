@@ -188,6 +188,11 @@ def test_presets_and_overrides():
     # a task solved 3 times in 4 is not given up after a few unlucky attempts (T3 was, at 0/3)
     assert state.data.give_up_after == 10 and quick.data.give_up_after == 3
     assert state.train.precision == quick.train.precision == "32-true"
+    # the scripted T3 takes up to 590 steps (SCRIPT_VERSION 5): collected and evaluated at
+    # LIBERO's 600; the state policies train 12,000 steps (under-trained at 3,000)
+    assert state.data.max_steps == quick.data.max_steps == 600
+    assert state.eval.max_steps == quick.eval.max_steps == 600
+    assert state.train.max_steps == 12000
 
 
 def test_the_state_variant_reads_states_not_frames():
