@@ -113,6 +113,12 @@ def override_key(override: str) -> str:
 
 
 # --- which training seeds an experiment runs -------------------------------------------------------
+REFERENCE_SEED = 0
+"""The training seed in the folder name and rows of every reference row (floors, ceiling): they
+train nothing and draw their episodes from the eval seeds alone, so one evaluation serves every
+training seed, including a later command that runs only other seeds (``--set
+eval.train_seeds=42``), which evaluated them again under ``s42`` before."""
+
 SeedRule = Callable[[Config, bool], list[int]]
 """(config, whether the user set eval.train_seeds) -> the training seeds of the cells."""
 
@@ -324,7 +330,7 @@ def plan(name: str, *, preset: str, runs: Path, envs: list[str] | None = None,
     cells, jobs = [], []
     for (e, tag), cfg in cfgs.items():
         for m in rows:
-            for s in (seeds if learned(m) else seeds[:1]):
+            for s in (seeds if learned(m) else (REFERENCE_SEED,)):
                 cj = cell_jobs(cfg, m, s, runs, spec.stage)
                 cid = f"{e}-{m}-s{s}" + (f"-{tag}" if tag else "")
                 cells.append(Cell(cid, e, m, s, tag, cfg, cj[-1].folder))

@@ -290,6 +290,28 @@ def test_reference_rows_are_not_evaluated_again_for_new_demonstrations(tmp_path,
     assert eval_dir(shorter, "random", 0, tmp_path) != old["random"]
 
 
+def test_a_command_for_other_training_seeds_reuses_the_reference_rows(tmp_path):
+    """Running seeds one command at a time (``--set eval.train_seeds=42`` after seed 0) plans the
+    floors and the ceiling in the same folders, so they are evaluated once (they train nothing and
+    their episodes come from the eval seeds), while each seed trains its own models."""
+    from harness.experiments import plan
+
+    def folders(seeds):
+        p = plan("table2", preset="state", runs=tmp_path,
+                 overrides=[f"eval.train_seeds={seeds}"])
+        return {(c.method, c.seed): c.folder for c in p.cells}
+
+    first, later, all3 = folders("0"), folders("42"), folders("0,42,3072")
+    for ref in ("random", "noop", "scripted"):
+        assert later[(ref, 0)] == first[(ref, 0)] == all3[(ref, 0)]
+        assert (ref, 42) not in later
+    assert later[("rwm_libero", 42)] == all3[("rwm_libero", 42)] != first[("rwm_libero", 0)]
+    t1 = plan("table1", preset="smoke", runs=tmp_path, envs=["tworoom"],
+              overrides=["eval.train_seeds=42"])
+    assert {c.seed for c in t1.cells if c.method in ("random", "noop")} == {0}
+    assert {c.seed for c in t1.cells if c.method == "rwm"} == {42}
+
+
 def test_table2_is_an_experiment_with_floors_and_a_ceiling(tmp_path):
     from envs.config import ConfigError
     from harness.experiments import NOT_COMPARABLE, experiment, plan
