@@ -260,3 +260,15 @@ class LiberoModelConfig(Section):
     """Weight of L_consist."""
     lambda_delta: float = Field(1.0, ge=0)
     """Weight of the delta predictor's loss."""
+    delta_history: int = Field(1, ge=1)
+    """Latents the delta predictor reads (z_{t-m+1..t}; at most ``model.history``): 1 is
+    D(z_t, task); 2 also sees z_{t-1}, i.e. how the scene is moving (the qpos and the
+    proprioception hold positions, no velocities). Its rollout slides the window over its own
+    predictions."""
+
+    @model_validator(mode="after")
+    def _delta_window(self):
+        if self.delta_history > self.history:
+            raise ValueError(f"model.delta_history={self.delta_history} must be at most "
+                             f"model.history={self.history}")
+        return self

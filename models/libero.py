@@ -178,7 +178,7 @@ class RWMLiberoModule(LiberoBase):
         super().__init__(**kw)
         c, D = self.cfg, self.cfg.latent_dim
         self.idm = TaskMLP((c.history + 1) * D + c.task_dim, self.block, c.idm_hidden)
-        self.delta = TaskMLP(D + c.task_dim, D, c.idm_hidden)
+        self.delta = TaskMLP(c.delta_history * D + c.task_dim, D, c.idm_hidden)
 
     def _idm(self, temb: torch.Tensor):
         def call(hist: torch.Tensor, nxt: torch.Tensor) -> torch.Tensor:
@@ -186,12 +186,15 @@ class RWMLiberoModule(LiberoBase):
             return self.idm(hist.flatten(-2), nxt, e)
         return call
 
-    def rollout(self, z0: torch.Tensor, temb: torch.Tensor, steps: int) -> torch.Tensor:
-        """The delta predictor's path: (B, D) -> (B, steps, D), z^_{j} = z^_{j-1} + D(z^_{j-1})."""
-        out, z = [], z0
+    def rollout(self, window: torch.Tensor, temb: torch.Tensor, steps: int) -> torch.Tensor:
+        """The delta predictor's path from the last ``delta_history`` latents (B, m, D), oldest
+        first -> (B, steps, D): z^_{j} = z^_{j-1} + D(z^_{j-m..j-1}), the window sliding over
+        its own predictions."""
+        out = []
         for _ in range(steps):
-            z = z + self.delta(z, temb)
+            z = window[:, -1] + self.delta(window.flatten(-2), temb)
             out.append(z)
+            window = torch.cat([window[:, 1:], z[:, None]], 1)
         return torch.stack(out, 1)
 
     def losses(self, batch):
@@ -201,7 +204,8 @@ class RWMLiberoModule(LiberoBase):
         r = rwm_losses(z, batch["actions"], self._idm(temb), history=k,
                        lambda_enc=c.lambda_enc, lambda_consist=c.lambda_consist)
         seg = z[:, k - 1:]  # (B, L+1, D)
-        pred = self.rollout(seg[:, 0], temb, seg.shape[1] - 1)  # (B, L, D)
+        m = c.delta_history
+        pred = self.rollout(z[:, k - m:k], temb, seg.shape[1] - 1)  # (B, L, D)
         l_delta = ((pred.float() - seg[:, 1:].detach().float()) ** 2).mean()
         total = r.total + c.lambda_delta * l_delta
         return {"loss": total, "l_int": r.int, "l_enc": r.enc, "l_consist": r.consist,
@@ -210,7 +214,7 @@ class RWMLiberoModule(LiberoBase):
     @torch.no_grad()
     def act(self, z_hist, task, blocks):
         temb = self.task_emb(task)
-        path = self.rollout(z_hist[:, -1], temb, blocks)  # (N, blocks, D)
+        path = self.rollout(z_hist[:, -self.cfg.delta_history:], temb, blocks)  # (N, blocks, D)
         seq = torch.cat([z_hist, path], 1)  # (N, k + blocks, D)
         hist, nxt = idm_windows(seq, self.cfg.history)  # (N, blocks, k, D), (N, blocks, D)
         return self.unstandardise_blocks(self._idm(temb)(hist, nxt))

@@ -68,10 +68,52 @@ def test_delta_rollout_builds_the_path_from_displacements():
 
     m = RWMLiberoModule(**_kwargs(_model_cfg()))
     z0, temb = torch.randn(B, D), torch.randn(B, 4)
-    path = m.rollout(z0, temb, 3)  # (B, 3, D)
+    path = m.rollout(z0[:, None], temb, 3)  # (B, 3, D)
     step1 = z0 + m.delta(z0, temb)
     assert path.shape == (B, 3, D) and torch.allclose(path[:, 0], step1)
     assert torch.allclose(path[:, 1], step1 + m.delta(step1, temb))
+
+
+def test_a_delta_predictor_with_history_reads_the_last_latents_and_slides_over_its_own():
+    """``model.delta_history=2``: D reads (z_{t-1}, z_t); its second step reads (z_t, z^_{t+1});
+    the training loss and the policy feed it the window; more than ``model.history`` is refused;
+    the default keeps the models' keys."""
+    import torch
+    from pydantic import ValidationError
+
+    from harness.config import apply_overrides, make_config
+    from harness.runs import model_key
+    from models.libero import LiberoPolicy, RWMLiberoModule
+
+    torch.manual_seed(0)
+    m = RWMLiberoModule(**_kwargs(_model_cfg(delta_history=2)))
+    win, temb = torch.randn(B, 2, D), torch.randn(B, 4)
+    path = m.rollout(win, temb, 2)
+    step1 = win[:, 1] + m.delta(win.flatten(-2), temb)
+    step2 = step1 + m.delta(torch.cat([win[:, 1], step1], -1), temb)
+    assert torch.allclose(path[:, 0], step1) and torch.allclose(path[:, 1], step2)
+    other = win.clone()
+    other[:, 0] += 1.0  # the older latent changes the displacement
+    assert not torch.allclose(m.rollout(other, temb, 1), path[:, :1])
+    F = K - 1 + L + 1
+    batch = {"frames": torch.randint(0, 255, (B, F, R, R, 3), dtype=torch.uint8),
+             "proprio": torch.randn(B, F, P), "actions": torch.randn(B, L, 5 * A),
+             "task": torch.randint(0, 10, (B,))}
+    out = m.losses(batch)
+    out["loss"].backward()
+    assert torch.isfinite(out["loss"]) and m.delta.net[0].weight.grad is not None
+    m.eval()
+    pol = LiberoPolicy(m, h=5)
+    pol.reset()
+    for _ in range(2):
+        assert np.isfinite(pol(np.zeros((R, R, 3), np.uint8), np.zeros(P, np.float32),
+                               task=1)).all()
+    with pytest.raises(ValidationError, match="delta_history"):
+        _model_cfg(delta_history=K + 1)
+    state = make_config("state", "libero_goal")
+    assert "delta_history" not in model_key(state, "rwm_libero", 0)["model"]
+    two = apply_overrides(state, ["model.delta_history=2"])
+    assert model_key(two, "rwm_libero", 0)["model"]["delta_history"] == 2
 
 
 def _tiny_dataset(root, episodes=4, steps=30):
