@@ -130,3 +130,38 @@ def experts_cmd(
         env.close()
     if len(task_ids) > 1:
         typer.echo(f"({len(init_ids)} init states each, {time.perf_counter() - t0:.0f} s)")
+
+
+@libero_app.command("errors")
+def errors_cmd(
+        runs: Annotated[Path | None, typer.Option(
+            help="Runs folder (default $HARNESS_RUNS, else runs/).")] = None,
+        rows: Annotated[int, typer.Option(help="Validation segments per model at most.")]
+        = 4096):
+    """What limits each trained Table 2 model, offline: its first action block's error on its
+    own validation segments (standardised action units) and, for RWM, the IDM's error given the
+    true next latent and the share of the displacement its delta predictor leaves unexplained."""
+    from harness.libero import action_errors
+    from harness.runs import RunsFolderError, runs_root
+    from models.methods import LIBERO_METHODS
+
+    try:
+        if rows < 1:
+            raise ValueError("--rows must be >= 1")
+        root = runs_root(runs, create=False)
+    except (ValueError, RunsFolderError) as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2) from None
+    cells = sorted(p for m in LIBERO_METHODS for p in (root / "models").glob(f"*-{m}-s*")
+                   if (p / "model.ckpt").exists())
+    if not cells:
+        typer.echo(f"error: no trained Table 2 model in {root / 'models'}", err=True)
+        raise typer.Exit(2)
+    typer.echo("model | method | seed | steps | segments | policy MSE | IDM on true next | "
+               "unexplained displacement | delta history")
+    for p in cells:
+        e = action_errors(p, rows)
+        rwm = "idm_true" in e
+        typer.echo(f"{p.name} | {e['method']} | {e['seed']} | {e['steps']} | {e['segments']} | "
+                   f"{e['policy']:.4f} | " + (f"{e['idm_true']:.4f} | {e['unexplained']:.1%} | "
+                                             f"{e['delta_history']}" if rwm else "- | - | -"))

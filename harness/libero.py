@@ -141,3 +141,43 @@ def evaluate(cfg: LiberoConfig, method: str, seed: int, out: Path, run: Path | N
     full = pd.concat(parts, ignore_index=True).sort_values(["task", "eval_seed", "episode"])
     finish_rows(out, "eval", full, [out / f"task{t}.parquet" for t in ev.tasks],
                 episodes=len(full), sr=float(full.success.mean()))
+
+
+# --- offline: what limits a trained policy ---------------------------------------------------------
+def action_errors(run: Path, rows: int = 4096, batch: int = 256) -> dict:
+    """The offline action errors of one trained Table 2 model (``models/<cell>/``) on its own
+    validation segments (the seeded split its training held out; at most ``rows``), in
+    standardised action units: ``policy`` for every method, and for RWM the IDM given the true
+    next latent (``idm_true``) and the share of the latent displacement its delta predictor
+    leaves unexplained (``unexplained``). Lower ``policy`` is a better action; RWM's ``policy``
+    above ``idm_true`` is what its delta predictor costs it."""
+    import json
+
+    import torch
+
+    from envs.dataset import TrajectoryDataset
+    from models.libero import LiberoDataModule
+
+    run = Path(run)
+    info = json.loads((run / "config.json").read_text())
+    module = load_module(run, "cpu")
+    mc, tc = info["model"], info["train"]
+    ds = TrajectoryDataset(info["dataset"], verify=False)
+    dm = LiberoDataModule(ds, frame_skip=mc["frame_skip"], segment=mc["segment"],
+                          history=mc["history"], batch_size=batch, val_frac=tc["val_frac"],
+                          seed=info["seed"], heldout_frac=tc.get("heldout_frac", 0.0),
+                          frames=module.reads_frames)
+    vs = dm.val_set
+    idx = np.arange(min(len(vs), rows))
+    parts: dict[str, list] = {}
+    for i in range(0, len(idx), batch):
+        for k, v in module.action_errors(vs.batch(idx[i:i + batch])).items():
+            parts.setdefault(k, []).append(v)
+    sums = {k: float(torch.cat(v).double().sum()) for k, v in parts.items()}
+    out = {"method": info["method"], "seed": info["seed"], "steps": tc["max_steps"],
+           "delta_history": mc.get("delta_history", 1), "segments": len(idx),
+           "policy": sums["policy"] / len(idx)}
+    if "idm_true" in sums:
+        out["idm_true"] = sums["idm_true"] / len(idx)
+        out["unexplained"] = sums["delta_err2"] / max(sums["disp2"], 1e-12)
+    return out

@@ -168,6 +168,14 @@ class LiberoBase(L.LightningModule):
         """z_hist (N, k, D) latents (oldest first), task (N,) -> (N, blocks, fs, A) raw actions."""
         raise NotImplementedError
 
+    @torch.no_grad()
+    def action_errors(self, batch) -> dict[str, torch.Tensor]:
+        """Per-segment errors on demonstration segments, offline: ``policy``, the squared error
+        (standardised action units, mean over the block) of the first action block the policy
+        would execute from the segment's first model step (what ``eval.h`` = frame_skip acts
+        on); RWM adds what its two stages contribute (:meth:`RWMLiberoModule.action_errors`)."""
+        raise NotImplementedError
+
 
 class RWMLiberoModule(LiberoBase):
     """RWM with a delta predictor, proprio fusion and task conditioning."""
@@ -220,6 +228,24 @@ class RWMLiberoModule(LiberoBase):
         return self.unstandardise_blocks(self._idm(temb)(hist, nxt))
 
 
+    @torch.no_grad()
+    def action_errors(self, batch):
+        """``policy``: the IDM on the delta predictor's next latent (what RWM acts on);
+        ``idm_true``: the IDM on the demonstration's encoded next latent; ``delta_err2`` and
+        ``disp2``: |z^_{t+1} - z_{t+1}|^2 and |z_{t+1} - z_t|^2 (their sums' ratio: the share of
+        the displacement the delta predictor leaves unexplained)."""
+        k, m = self.cfg.history, self.cfg.delta_history
+        z = self.encode(self.observations(batch), batch["proprio"])
+        temb = self.task_emb(batch["task"])
+        hist, nxt = idm_windows(z, k)  # (B, L, k, D), (B, L, D)
+        zhat = self.rollout(z[:, k - m:k], temb, 1)  # (B, 1, D)
+        call, a = self._idm(temb), batch["actions"].float()[:, :1]
+        return {"policy": ((call(hist[:, :1], zhat) - a) ** 2).mean((1, 2)),
+                "idm_true": ((call(hist[:, :1], nxt[:, :1]) - a) ** 2).mean((1, 2)),
+                "delta_err2": ((zhat[:, 0] - nxt[:, 0]) ** 2).sum(-1),
+                "disp2": ((nxt[:, 0] - z[:, k - 1]) ** 2).sum(-1)}
+
+
 class BCModule(LiberoBase):
     """Behaviour cloning: an action head on (z_{t-k+1..t}, task)."""
 
@@ -244,6 +270,16 @@ class BCModule(LiberoBase):
     def act(self, z_hist, task, blocks):
         pred = self.head(z_hist.flatten(-2), self.task_emb(task))  # (N, fs*A): one block
         return self.unstandardise_blocks(pred)[:, None]
+
+
+    @torch.no_grad()
+    def action_errors(self, batch):
+        """``policy``: the head's first block against the demonstration's."""
+        k = self.cfg.history
+        z = self.encode(self.observations(batch), batch["proprio"])
+        hist, _ = idm_windows(z, k)
+        pred = self.head(hist[:, 0].flatten(-2), self.task_emb(batch["task"]))
+        return {"policy": ((pred.float() - batch["actions"].float()[:, 0]) ** 2).mean(-1)}
 
 
 MODULES = {"rwm_libero": RWMLiberoModule, "bc_libero": BCModule}

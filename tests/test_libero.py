@@ -201,6 +201,57 @@ def test_training_resumes_where_it_stopped(tmp_path, monkeypatch):
     assert all(torch.equal(a[k], b[k]) for k in a)
 
 
+def test_offline_action_errors_say_what_the_delta_predictor_costs(tmp_path, monkeypatch):
+    """``harness libero errors``: every trained model's first-block action error on its own
+    validation segments; RWM's IDM on the true next latent beside it, and the displacement its
+    delta predictor leaves unexplained (0, and the policy's error the IDM's, when the predictor
+    is exact)."""
+    from typer.testing import CliRunner
+
+    from harness.cli import app
+    from harness.libero import action_errors
+    from models.config import TrainConfig
+    from models.libero import RWMLiberoModule
+    from models.train import train
+
+    ds = _tiny_dataset(tmp_path / "ds")
+    tcfg = TrainConfig(max_steps=3, batch_size=4, val_every=3, precision="32-true")
+    cfg = _model_cfg()
+    models = tmp_path / "runs" / "models"
+    for method in ("rwm_libero", "bc_libero"):
+        train(method, ds, models / f"libero_goal-{method}-s0-abc", model=cfg, section=cfg,
+              train=tcfg, seed=0)
+    rwm = action_errors(models / "libero_goal-rwm_libero-s0-abc")
+    bc = action_errors(models / "libero_goal-bc_libero-s0-abc")
+    assert rwm["segments"] == bc["segments"] > 0 and set(bc) < set(rwm)
+    assert rwm["unexplained"] > 0 and rwm["policy"] != rwm["idm_true"]
+
+    def exact(self, window, temb, steps):  # the true next latents, as if D were perfect
+        return exact.next[:, :steps]
+
+    real = RWMLiberoModule.action_errors
+
+    def with_true_next(self, batch):
+        z = self.encode(self.observations(batch), batch["proprio"])
+        exact.next = z[:, self.cfg.history:]
+        return real(self, batch)
+
+    monkeypatch.setattr(RWMLiberoModule, "rollout", exact)
+    monkeypatch.setattr(RWMLiberoModule, "action_errors", with_true_next)
+    ideal = action_errors(models / "libero_goal-rwm_libero-s0-abc")
+    assert ideal["unexplained"] == 0 and abs(ideal["policy"] - ideal["idm_true"]) < 1e-9
+    monkeypatch.undo()
+    res = CliRunner().invoke(app, ["libero", "errors", "--runs", str(tmp_path / "runs")])
+    assert res.exit_code == 0, res.output
+    lines = [x for x in res.output.splitlines() if x.startswith("libero_goal-")]
+    assert [x.split(" | ")[1] for x in lines] == ["bc_libero", "rwm_libero"]
+    assert f"{rwm['policy']:.4f}" in lines[1] and f"{rwm['unexplained']:.1%}" in lines[1]
+    res = CliRunner().invoke(app, ["libero", "errors", "--runs", str(tmp_path / "none")])
+    assert res.exit_code == 2 and "does not exist" in res.output
+    res = CliRunner().invoke(app, ["libero", "errors", "--runs", str(tmp_path / "ds")])
+    assert res.exit_code == 2 and "no trained Table 2 model" in res.output
+
+
 # --- Table 2's config, keys and jobs ------------------------------------------------------------
 def test_presets_and_overrides():
     from envs.config import ConfigError
