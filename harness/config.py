@@ -166,8 +166,9 @@ class LiberoEvalConfig(Section):
     wait_steps: int = Field(10, ge=0)
     """No-op steps after the reset while the objects settle (LIBERO's evaluation: 10)."""
     h: int = Field(5, ge=1)
-    """Closed-loop interval: env steps executed between two replans (a multiple of the model's
-    frame skip keeps the latent history on the model-step grid)."""
+    """Closed-loop interval: env steps executed between two replans; it divides
+    ``model.frame_skip`` (5: one action block per replan; 1: a replan at every env step,
+    executing the first action of each predicted block)."""
     eval_seeds: tuple[Seed, ...] = Field((0,), min_length=1)
     """Eval seeds (each draws its episodes' init states)."""
     train_seeds: tuple[Seed, ...] = Field(PAPER_TRAIN_SEEDS, min_length=1)
@@ -198,6 +199,10 @@ class LiberoConfig(Section):
         if self.model.frame_skip % self.data.render_every:
             raise ValueError(f"data.render_every={self.data.render_every} must divide "
                              f"model.frame_skip={self.model.frame_skip}")
+        if self.model.frame_skip % self.eval.h:
+            raise ValueError(f"eval.h={self.eval.h} must divide model.frame_skip="
+                             f"{self.model.frame_skip}: the policies read latents one model step "
+                             "apart (h below it replans inside an action block)")
         if self.model.encoder == "vit_small" and self.data.resolution % 14:
             raise ValueError("model.encoder=vit_small needs data.resolution a multiple of 14")
         ids = self.eval.tasks + self.data.tasks

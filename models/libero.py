@@ -319,12 +319,20 @@ class LiberoDataModule(SegmentDataModule):
 
 
 class LiberoPolicy:
-    """Closed-loop acting: at each replan encode the frame and proprio, keep the last k latents
-    per episode, return the actions of the next ``h`` env steps."""
+    """Closed-loop acting: every ``h`` env steps encode the frame (or state) and proprio and
+    return the actions of the next ``h`` env steps. The IDM and the BC head read latents one
+    model step (``frame_skip`` env steps) apart, so ``h`` must divide the frame skip: the policy
+    keeps the latents it encoded and takes every (frame_skip / h)-th. ``h`` = frame_skip executes
+    one action block per replan; a smaller ``h`` replans inside a block (receding horizon: the
+    first ``h`` actions of each predicted block)."""
 
     def __init__(self, module: LiberoBase, h: int, device="cpu"):
         self.m, self.h, self.device = module, int(h), torch.device(device)
         self.fs = module.cfg.frame_skip
+        if self.h < 1 or self.fs % self.h:
+            raise ValueError(f"eval.h={h} must divide the model's frame skip {self.fs} (its "
+                             f"latent history is {self.fs} env steps apart)")
+        self.stride = self.fs // self.h
         self.hist: list[torch.Tensor] = []
 
     def reset(self) -> None:
@@ -337,10 +345,10 @@ class LiberoPolicy:
         z = self.m.encode(torch.from_numpy(np.ascontiguousarray(obs))[None].to(self.device),
                           torch.from_numpy(np.asarray(proprio, np.float32))[None]
                           .to(self.device))[0]
-        k = self.m.cfg.history
-        self.hist = (self.hist + [z])[-k:]
-        hist = [self.hist[0]] * (k - len(self.hist)) + self.hist  # clamped to the first frame
-        blocks = max(1, -(-self.h // self.fs))
+        k, st = self.m.cfg.history, self.stride
+        self.hist = (self.hist + [z])[-((k - 1) * st + 1):]
+        last = len(self.hist) - 1  # z_{t-j*fs}, clamped to the episode's first latent
+        hist = [self.hist[max(0, last - j * st)] for j in range(k - 1, -1, -1)]
         acts = self.m.act(torch.stack(hist)[None], torch.tensor([task], device=self.device),
-                          blocks)  # (1, blocks, fs, A)
+                          1)  # (1, 1, fs, A)
         return acts[0].reshape(-1, self.m.action_dim)[: self.h].cpu().numpy()

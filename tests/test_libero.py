@@ -116,6 +116,40 @@ def test_a_delta_predictor_with_history_reads_the_last_latents_and_slides_over_i
     assert model_key(two, "rwm_libero", 0)["model"]["delta_history"] == 2
 
 
+def test_a_policy_replanning_inside_a_block_keeps_its_history_a_model_step_apart(monkeypatch):
+    """``eval.h=1`` replans at every env step; the latents it gives the IDM / BC head are still
+    ``frame_skip`` env steps apart (z_{t-5}, z_t), clamped to the episode's first one; an ``h``
+    that does not divide the frame skip is refused (one line, at config time too)."""
+    import torch
+
+    from envs.config import ConfigError
+    from harness.config import apply_overrides, make_config
+    from models.libero import BCModule, LiberoPolicy
+
+    m = BCModule(**_kwargs(_model_cfg()))
+    m.eval()
+    seen = []
+    monkeypatch.setattr(m, "encode", lambda obs, p: obs.float().reshape(1, 1).expand(1, D))
+    monkeypatch.setattr(m, "act", lambda zh, task, blocks: (
+        seen.append(zh[0, :, 0].tolist()), torch.zeros(1, blocks, 5, A))[1])
+    pol = LiberoPolicy(m, h=1)
+    pol.reset()
+    for t in range(8):  # the "observation" is the env step, so each latent says its step
+        assert pol(np.array([t]), np.zeros(P, np.float32), task=0).shape == (1, A)
+    assert seen == [[0, 0], [0, 1], [0, 2], [0, 3], [0, 4], [0, 5], [1, 6], [2, 7]]
+    seen.clear()
+    pol = LiberoPolicy(m, h=5)
+    for t in (0, 5, 10):
+        assert pol(np.array([t]), np.zeros(P, np.float32), task=0).shape == (5, A)
+    assert seen == [[0, 0], [0, 5], [5, 10]]
+    for bad in (2, 10):
+        with pytest.raises(ValueError, match="must divide"):
+            LiberoPolicy(m, h=bad)
+        with pytest.raises(ConfigError, match="must divide model.frame_skip"):
+            apply_overrides(make_config("state", "libero_goal"), [f"eval.h={bad}"])
+    assert apply_overrides(make_config("state", "libero_goal"), ["eval.h=1"]).eval.h == 1
+
+
 def _tiny_dataset(root, episodes=4, steps=30):
     """A LIBERO-Goal-shaped dataset in the Arrow format (two tasks, images every 5 steps)."""
     import hashlib
