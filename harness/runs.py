@@ -124,8 +124,9 @@ def model_key(cfg: AnyConfig, method: str, seed: int) -> dict:
         if model["encoder"] != "mlp":  # the pixel models keep the keys they had
             for k in ("mlp_hidden", "mlp_layers"):
                 model.pop(k)
-        if model["delta_history"] == 1:  # models from before the option keep their keys
-            model.pop("delta_history")
+        for k, default in (("delta_history", 1), ("delta_target", "next")):
+            if model[k] == default:  # models from before the option keep their keys
+                model.pop(k)
         return {"data": data_key(cfg), "method": method, "model": model,
                 "train": {**train, "seed": seed}, "trainer": 2}
     spec = spec_of(method)

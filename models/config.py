@@ -266,6 +266,13 @@ class LiberoModelConfig(Section):
     proprioception hold positions, no velocities). Its rollout slides the window over its own
     predictions."""
 
+    delta_target: Literal["next", "interpolation"] = "next"
+    """What the delta predictor's rollout is trained against: ``next``, the demonstration's
+    encoded future latents z_{t+1..t+L}; ``interpolation``, the points of RWM's constructed path
+    from z_t to z_{t+L} (the pairs L_int trains the IDM on), reading the paper's "the predicted
+    latent delta replaces the unavailable goal-conditioned latent displacement" literally: then
+    D(z_t) is the step (z_{t+L} - z_t) / L towards the latent L model steps ahead."""
+
     @model_validator(mode="after")
     def _delta_window(self):
         if self.delta_history > self.history:

@@ -11,8 +11,11 @@ delta predictor and the IDM (a learned task embedding, i.e. a one-hot task id ti
 Training on the demonstrations' segments o_t .. o_u (L = u - t model steps, history k):
 
     L_int, L_enc, L_consist   RWM's three losses (``models.rwm.rwm_losses``) with the task IDM
-    L_delta = 1/L sum_{j=1}^{L} |z^_{t+j} - sg(z_{t+j})|^2    the delta predictor's rollout
-                                                              against the future latents
+    L_delta = 1/L sum_{j=1}^{L} |z^_{t+j} - sg(y_j)|^2       the delta predictor's rollout
+                                                              against y: the future latents
+                                                              z_{t+j} (model.delta_target=next)
+                                                              or the constructed path's points
+                                                              (=interpolation)
     L = L_int + lambda_enc L_enc + lambda_consist L_consist + lambda_delta L_delta
 
 The behaviour-cloning reference (:class:`BCModule`) has the same fused encoder and task embedding
@@ -37,7 +40,7 @@ from models.data import SegmentDataModule, SegmentSet
 from models.encoders import CNNEncoder, LatentNorm, StateMLP, ViTEncoder
 from models.lit import adamw_warmup_cosine
 from models.methods import LIBERO_METHODS
-from models.rwm import idm_windows, rwm_losses
+from models.rwm import construct, idm_windows, rwm_losses
 
 METHODS = tuple(LIBERO_METHODS)
 """The learned rows of Table 2 (registered in ``models.methods``)."""
@@ -212,9 +215,11 @@ class RWMLiberoModule(LiberoBase):
         r = rwm_losses(z, batch["actions"], self._idm(temb), history=k,
                        lambda_enc=c.lambda_enc, lambda_consist=c.lambda_consist)
         seg = z[:, k - 1:]  # (B, L+1, D)
-        m = c.delta_history
-        pred = self.rollout(z[:, k - m:k], temb, seg.shape[1] - 1)  # (B, L, D)
-        l_delta = ((pred.float() - seg[:, 1:].detach().float()) ** 2).mean()
+        m, steps = c.delta_history, seg.shape[1] - 1
+        pred = self.rollout(z[:, k - m:k], temb, steps)  # (B, L, D)
+        target = seg[:, 1:] if c.delta_target == "next" else \
+            construct(seg[:, 0], seg[:, -1], steps)[:, 1:]
+        l_delta = ((pred.float() - target.detach().float()) ** 2).mean()
         total = r.total + c.lambda_delta * l_delta
         return {"loss": total, "l_int": r.int, "l_enc": r.enc, "l_consist": r.consist,
                 "l_delta": l_delta}

@@ -116,6 +116,39 @@ def test_a_delta_predictor_with_history_reads_the_last_latents_and_slides_over_i
     assert model_key(two, "rwm_libero", 0)["model"]["delta_history"] == 2
 
 
+def test_the_delta_predictor_can_be_trained_towards_the_constructed_path():
+    """``model.delta_target=interpolation``: L_delta is zero exactly when the rollout follows the
+    straight path z_t -> z_{t+L} (what L_int trains the IDM on), not the encoded latents; the
+    default's target stays the encoded ones; only the non-default value enters the key."""
+    import torch
+
+    from harness.config import apply_overrides, make_config
+    from harness.runs import model_key
+    from models.libero import RWMLiberoModule
+    from models.rwm import construct
+
+    torch.manual_seed(0)
+    F = K - 1 + L + 1
+    z = torch.randn(B, F, D)
+    batch = {"frames": torch.zeros(B, F, R, R, 3, dtype=torch.uint8),
+             "proprio": torch.zeros(B, F, P), "actions": torch.randn(B, L, 5 * A),
+             "task": torch.zeros(B, dtype=torch.long)}
+    seg = z[:, K - 1:]
+    line = construct(seg[:, 0], seg[:, -1], L)[:, 1:]
+    for target, follows in (("interpolation", line), ("next", seg[:, 1:])):
+        m = RWMLiberoModule(**_kwargs(_model_cfg(delta_target=target)))
+        m.encode = lambda obs, p: z
+        m.rollout = lambda window, temb, steps, f=follows: f[:, :steps]
+        assert float(m.losses(batch)["l_delta"]) == 0.0
+        other = line if target == "next" else seg[:, 1:]
+        m.rollout = lambda window, temb, steps, f=other: f[:, :steps]
+        assert float(m.losses(batch)["l_delta"]) > 0.01
+    state = make_config("state", "libero_goal")
+    assert "delta_target" not in model_key(state, "rwm_libero", 0)["model"]
+    interp = apply_overrides(state, ["model.delta_target=interpolation"])
+    assert model_key(interp, "rwm_libero", 0)["model"]["delta_target"] == "interpolation"
+
+
 def test_a_policy_replanning_inside_a_block_keeps_its_history_a_model_step_apart(monkeypatch):
     """``eval.h=1`` replans at every env step; the latents it gives the IDM / BC head are still
     ``frame_skip`` env steps apart (z_{t-5}, z_t), clamped to the episode's first one; an ``h``
