@@ -150,13 +150,15 @@ def model_key(cfg: AnyConfig, method: str, seed: int) -> dict:
 def eval_key(cfg: AnyConfig, method: str, seed: int) -> dict:
     """The model's key (a reference row: the data key and frame skip), the ``plan`` fields the
     method reads and the protocol fields (LIBERO-Goal: and the init states it draws from; its
-    reference rows read no demonstration: the floors are keyed by the env alone, the scripted
-    ceiling by the script's version, so new demonstrations do not evaluate them again)."""
+    reference rows read no demonstration and do not replan: the floors are keyed by the env
+    alone, the scripted ceiling by the script's version, neither by ``eval.h``, so new
+    demonstrations or another closed-loop interval do not evaluate them again)."""
     if isinstance(cfg, LiberoConfig):
         ev = {k: v for k, v in to_dict(cfg.eval).items() if k != "train_seeds"}
         if method in LIBERO_METHODS:
             model = model_key(cfg, method, seed)
-        else:
+        else:  # they act at every env step: eval.h is not theirs (its default keeps their keys)
+            ev["h"] = type(cfg.eval).model_fields["h"].default
             model = {"env": cfg.env, "method": method}
             if method == "scripted":
                 model["script"] = SCRIPT_VERSION

@@ -448,6 +448,10 @@ def test_reference_rows_are_not_evaluated_again_for_new_demonstrations(tmp_path,
     assert eval_dir(base, "noop", 0, tmp_path) == old["noop"]
     shorter = apply_overrides(base, ["eval.max_steps=100"])  # the protocol still keys them
     assert eval_dir(shorter, "random", 0, tmp_path) != old["random"]
+    replan = apply_overrides(base, ["eval.h=1"])  # they act every step: h is the policies'
+    for ref in ("random", "noop", "scripted"):
+        assert eval_dir(replan, ref, 0, tmp_path) == eval_dir(base, ref, 0, tmp_path)
+    assert eval_dir(replan, "bc_libero", 0, tmp_path) != eval_dir(base, "bc_libero", 0, tmp_path)
 
 
 def test_a_command_for_other_training_seeds_reuses_the_reference_rows(tmp_path):
