@@ -124,7 +124,8 @@ def model_key(cfg: AnyConfig, method: str, seed: int) -> dict:
         if model["encoder"] != "mlp":  # the pixel models keep the keys they had
             for k in ("mlp_hidden", "mlp_layers"):
                 model.pop(k)
-        for k, default in (("delta_history", 1), ("delta_target", "next")):
+        for k, default in (("delta_history", 1), ("delta_target", "next"),
+                           ("int_path", "interpolation")):
             if model[k] == default:  # models from before the option keep their keys
                 model.pop(k)
         return {"data": data_key(cfg), "method": method, "model": model,

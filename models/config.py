@@ -273,6 +273,13 @@ class LiberoModelConfig(Section):
     latent delta replaces the unavailable goal-conditioned latent displacement" literally: then
     D(z_t) is the step (z_{t+L} - z_t) / L towards the latent L model steps ahead."""
 
+    int_path: Literal["interpolation", "delta"] = "interpolation"
+    """The path L_int's IDM decodes into the segment's actions: ``interpolation``, RWM's
+    constructed straight path (the goal-image method's); ``delta``, the delta predictor's
+    rollout from z_t, the path RWM acts on here (the test-time path, as the straight path is
+    for the goal-image envs; not detached, so the action error also trains the predictor).
+    L_consist stays on the straight path."""
+
     @model_validator(mode="after")
     def _delta_window(self):
         if self.delta_history > self.history:

@@ -212,7 +212,8 @@ class RWMLiberoModule(LiberoBase):
         c, k = self.cfg, self.cfg.history
         z = self.encode(self.observations(batch), batch["proprio"])  # (B, k-1+L+1, D)
         temb = self.task_emb(batch["task"])  # (B, E)
-        r = rwm_losses(z, batch["actions"], self._idm(temb), history=k,
+        on_line = c.int_path == "interpolation"
+        r = rwm_losses(z, batch["actions"], self._idm(temb), history=k, use_int=on_line,
                        lambda_enc=c.lambda_enc, lambda_consist=c.lambda_consist)
         seg = z[:, k - 1:]  # (B, L+1, D)
         m, steps = c.delta_history, seg.shape[1] - 1
@@ -220,8 +221,13 @@ class RWMLiberoModule(LiberoBase):
         target = seg[:, 1:] if c.delta_target == "next" else \
             construct(seg[:, 0], seg[:, -1], steps)[:, 1:]
         l_delta = ((pred.float() - target.detach().float()) ** 2).mean()
-        total = r.total + c.lambda_delta * l_delta
-        return {"loss": total, "l_int": r.int, "l_enc": r.enc, "l_consist": r.consist,
+        l_int, total = r.int, r.total
+        if not on_line:  # L_int on the path RWM acts on: z_{t-k+1..t} then the rollout
+            hist, nxt = idm_windows(torch.cat([z[:, :k], pred], 1), k)
+            l_int = ((self._idm(temb)(hist, nxt).float() - batch["actions"].float()) ** 2).mean()
+            total = total + l_int
+        total = total + c.lambda_delta * l_delta
+        return {"loss": total, "l_int": l_int, "l_enc": r.enc, "l_consist": r.consist,
                 "l_delta": l_delta}
 
     @torch.no_grad()

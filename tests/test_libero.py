@@ -149,6 +149,37 @@ def test_the_delta_predictor_can_be_trained_towards_the_constructed_path():
     assert model_key(interp, "rwm_libero", 0)["model"]["delta_target"] == "interpolation"
 
 
+def test_l_int_can_decode_the_delta_predictors_path():
+    """``model.int_path=delta``: L_int's IDM decodes the delta predictor's rollout (the path RWM
+    acts on): with a rollout that follows the encoded latents it is L_enc exactly; with another
+    it differs and its gradient reaches the predictor; the default decodes the straight path."""
+    import torch
+
+    from models.libero import RWMLiberoModule
+
+    torch.manual_seed(0)
+    F = K - 1 + L + 1
+    batch = {"frames": torch.randint(0, 255, (B, F, R, R, 3), dtype=torch.uint8),
+             "proprio": torch.randn(B, F, P), "actions": torch.randn(B, L, 5 * A),
+             "task": torch.randint(0, 10, (B,))}
+    m = RWMLiberoModule(**_kwargs(_model_cfg(int_path="delta")))
+    real = m.rollout
+    z = m.encode(m.observations(batch), batch["proprio"]).detach()
+    m.encode = lambda obs, p: z
+    m.rollout = lambda window, temb, steps: z[:, K:K + steps]
+    out = m.losses(batch)
+    assert torch.allclose(out["l_int"], out["l_enc"])
+    m.rollout = real
+    out = m.losses(batch)
+    assert not torch.allclose(out["l_int"], out["l_enc"])
+    out["l_int"].backward()
+    assert m.delta.net[0].weight.grad.abs().sum() > 0
+    line = RWMLiberoModule(**_kwargs(_model_cfg()))
+    line.load_state_dict(m.state_dict())
+    line.encode = lambda obs, p: z
+    assert not torch.allclose(line.losses(batch)["l_int"], out["l_int"])
+
+
 def test_a_policy_replanning_inside_a_block_keeps_its_history_a_model_step_apart(monkeypatch):
     """``eval.h=1`` replans at every env step; the latents it gives the IDM / BC head are still
     ``frame_skip`` env steps apart (z_{t-5}, z_t), clamped to the episode's first one; an ``h``
