@@ -151,22 +151,19 @@ def action_errors(run: Path, rows: int = 4096, batch: int = 256) -> dict:
     next latent (``idm_true``) and the share of the latent displacement its delta predictor
     leaves unexplained (``unexplained``). Lower ``policy`` is a better action; RWM's ``policy``
     above ``idm_true`` is what its delta predictor costs it."""
-    import json
-
     import torch
 
     from envs.dataset import TrajectoryDataset
-    from models.libero import LiberoDataModule
+    from envs.files import read_json
+    from models.train import data_module
 
     run = Path(run)
-    info = json.loads((run / "config.json").read_text())
+    info = read_json(run / "config.json")
     module = load_module(run, "cpu")
-    mc, tc = info["model"], info["train"]
+    mc, tc = module.cfg, module.tcfg
     ds = TrajectoryDataset(info["dataset"], verify=False)
-    dm = LiberoDataModule(ds, frame_skip=mc["frame_skip"], segment=mc["segment"],
-                          history=mc["history"], batch_size=batch, val_frac=tc["val_frac"],
-                          seed=info["seed"], heldout_frac=tc.get("heldout_frac", 0.0),
-                          frames=module.reads_frames)
+    dm = data_module(info["method"], ds, model=mc, section=mc, train=tc, seed=info["seed"],
+                     batch_size=batch, num_workers=0)
     vs = dm.val_set
     idx = np.arange(min(len(vs), rows))
     parts: dict[str, list] = {}
@@ -174,8 +171,8 @@ def action_errors(run: Path, rows: int = 4096, batch: int = 256) -> dict:
         for k, v in module.action_errors(vs.batch(idx[i:i + batch])).items():
             parts.setdefault(k, []).append(v)
     sums = {k: float(torch.cat(v).double().sum()) for k, v in parts.items()}
-    out = {"method": info["method"], "seed": info["seed"], "steps": tc["max_steps"],
-           "delta_history": mc.get("delta_history", 1), "segments": len(idx),
+    out = {"method": info["method"], "seed": info["seed"], "steps": tc.max_steps,
+           "delta_history": mc.delta_history, "segments": len(idx),
            "policy": sums["policy"] / len(idx)}
     if "idm_true" in sums:
         out["idm_true"] = sums["idm_true"] / len(idx)

@@ -108,12 +108,9 @@ def train(method: str, ds, out: Path, *, model: ModelConfig, section: Section,
         return _launch_ddp(method, ds, out, section, seed, trains_on, sections)
     torch.set_num_threads(max(1, train.threads))  # every entry point alike: weights follow keys
     L.seed_everything(seed, workers=True, verbose=False)
-    m, t = model, train
-    dm = load(spec.data)(ds, frame_skip=m.frame_skip, segment=section.segment,
-                           history=m.history, batch_size=t.batch_size, val_frac=t.val_frac,
-                           seed=seed, num_workers=t.num_workers, heldout_frac=t.heldout_frac,
-                           rank=rank, world=world, frames=reads_frames(method, model),
-                           val_batches=t.val_batches, final_val_batches=t.final_val_batches)
+    t = train
+    dm = data_module(method, ds, model=model, section=section, train=t, seed=seed, rank=rank,
+                     world=world)
     steps_per_epoch = dm.train_batches
     total = t.epochs * steps_per_epoch if t.epochs > 0 else t.max_steps
     kwargs = dict(**sections, resolution=ds.resolution, action_dim=ds.action_dim,
@@ -204,6 +201,20 @@ def train(method: str, ds, out: Path, *, model: ModelConfig, section: Section,
     promote(final, out / "model.ckpt", module, total)
     write_json(out / "status.json", {"state": "done", "wall_s": wall})
     return out
+
+
+def data_module(method: str, ds, *, model: ModelConfig, section: Section, train: TrainConfig,
+                seed: int, rank: int = 0, world: int = 1, **kw):
+    """The data module a training of ``method`` reads (its seeded split, loaders and action
+    statistics); the same call rebuilds a finished run's validation segments offline
+    (``harness.libero.action_errors``). ``kw`` overrides its arguments (``batch_size``)."""
+    t = train
+    args = dict(frame_skip=model.frame_skip, segment=section.segment, history=model.history,
+                batch_size=t.batch_size, val_frac=t.val_frac, seed=seed,
+                num_workers=t.num_workers, heldout_frac=t.heldout_frac, rank=rank, world=world,
+                frames=reads_frames(method, model), val_batches=t.val_batches,
+                final_val_batches=t.final_val_batches)
+    return load(method_spec(method).data)(ds, **{**args, **kw})
 
 
 def _launch_ddp(method: str, ds, out: Path, section: Section, seed: int,
