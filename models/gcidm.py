@@ -7,8 +7,11 @@ eval mode), frozen: GC-IDM learns only the MLP (the GC-IDM paper amortises plann
 world-model latent space). Training pairs come from the batch's segment e_t .. e_u (L model steps,
 L = ``gcidm.gcidm_max_horizon``, the config's ``segment``): per sample,
 ``L`` pairs are drawn with the horizon j uniform in 1..L and the start i uniform in 0..L-j, and
-the target is the standardised action block a_i. Embeddings are computed on the fly (no cache on
-disk); the encoder runs without gradients.
+the target is the standardised action block a_i. The encoder is frozen, so a training embeds
+every frame its samples read once, before the first step (``GCIDMModule.embed_dataset``, in
+memory only), and its batches carry row indices instead of frames (``embeds_once``): the same
+embeddings as encoding each batch's frames (to float rounding), at a tenth of the encoder calls
+on the quick preset (800 steps x 64 samples x 7 frames against 40,000 frames).
 
 The frozen LeWM lives inside the GC-IDM module (``self.lewm``), rebuilt in ``__init__`` from the
 LeWM hyperparameters stored in this module's own hyperparameters, so a GC-IDM checkpoint holds
@@ -67,10 +70,14 @@ class GoalIDMBase(WorldModelModule):
         """(..., D), (..., D), remaining model steps j (...,) -> standardised block (..., fs*A)."""
         return self.idm(z, z_goal, self.horizon_feature(j))
 
+    def embed_batch(self, batch: dict) -> torch.Tensor:
+        """The embeddings (B, F, D) of a training batch's observations."""
+        with torch.set_grad_enabled(torch.is_grad_enabled() and not self.frozen_encoder):
+            return self.encode(self.observations(batch))
+
     def losses(self, batch, generator: torch.Generator | None = None) -> dict:
         k = self.mcfg.history
-        with torch.set_grad_enabled(torch.is_grad_enabled() and not self.frozen_encoder):
-            emb = self.encode(self.observations(batch))  # (B, F, D)
+        emb = self.embed_batch(batch)  # (B, F, D)
         seg = emb[:, k - 1:].float()  # (B, L+1, D)
         acts = batch["actions"]  # (B, L, fs*A)
         b, L = acts.shape[:2]
@@ -117,6 +124,9 @@ class GCIDMModule(GoalIDMBase):
     method = "gcidm"
 
     learned_encoder = False  # the frozen LeWM's
+    embeds_once = True
+    """Its training batches carry row indices, not frames: every frame a sample reads is
+    embedded once by :meth:`embed_dataset` (``models.train.data_module`` reads this)."""
 
     def __init__(self, model: dict, gcidm: dict, train: dict, *, resolution: int,
                  action_dim: int, total_steps: int, lewm_hparams: dict, obs_dim: int = 0,
@@ -149,6 +159,33 @@ class GCIDMModule(GoalIDMBase):
         embeddings."""
         return self.lewm.encode_emb(obs)
 
+    @torch.no_grad()
+    def embed_dataset(self, dm, chunk: int = 512) -> int:
+        """Embed, with the frozen LeWM, every dataset frame that a sample of ``dm``'s splits
+        reads (its training and validation segments), ``chunk`` frames at a time; training and
+        validation then look the embeddings up by row (:meth:`embed_batch`). Returns the number
+        of rows embedded."""
+        view = dm.view
+        rows = np.unique(np.concatenate([view.frame_rows(a).ravel()
+                                         for a in (dm.train_anchors, dm.val_anchors)]))
+        device = next(self.lewm.parameters()).device
+        table = torch.full((len(dm.ds), self.lewm.mcfg.latent_dim), float("nan"))
+        for i in range(0, len(rows), chunk):
+            part = rows[i:i + chunk]
+            frames = torch.from_numpy(dm.ds.pixels(part)).to(device)
+            table[torch.from_numpy(part)] = self.encode(frames).cpu()
+        self._table = table
+        return len(rows)
+
+    def embed_batch(self, batch: dict) -> torch.Tensor:
+        """A batch's embeddings: looked up by row once :meth:`embed_dataset` has run (a batch
+        without frames), else encoded."""
+        table = getattr(self, "_table", None)
+        if table is None or "frames" in batch:
+            return super().embed_batch(batch)
+        rows = batch["rows"]
+        return table[rows.cpu()].to(rows.device)
+
     @classmethod
     def for_training(cls, kwargs: dict, trains_on: str | None = None, dm=None) -> GCIDMModule:
         """The GC-IDM module to train: the finished LeWM run ``trains_on`` loaded, frozen and
@@ -163,6 +200,8 @@ class GCIDMModule(GoalIDMBase):
         module.lewm.load_state_dict(lewm.state_dict())
         module.lewm.requires_grad_(False)
         module.lewm.eval()
+        if dm is not None and not dm.frames and not module.reads_state:
+            module.embed_dataset(dm)  # its batches carry rows (embeds_once)
         return module
 
 

@@ -119,6 +119,9 @@ class WorldModelModule(L.LightningModule):
     """Model steps of a training sample (the probes use it for the constructed points)."""
     learned_encoder = True
     """False for the state oracles: their latent is a fixed function of the probe state."""
+    embeds_once = False
+    """True for a module whose pixel encoder is frozen and that embeds every frame its
+    training reads once (GC-IDM): its training batches then carry row indices, no frames."""
 
     def __init__(self, model: dict, train: dict, *, resolution: int, action_dim: int,
                  total_steps: int, obs_dim: int = 0, obs_angles: tuple[int, ...] = ()):

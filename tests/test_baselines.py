@@ -143,3 +143,36 @@ def test_gcidm_checkpoint_is_self_contained(smoke_model, tmp_path):
     res = int(mod.resolution)
     frames = torch.randint(0, 255, (2, res, res, 3), dtype=torch.uint8)
     assert torch.allclose(mod.encode(frames), lewm.encode_emb(frames))
+
+
+def test_gcidm_embeds_each_frame_once_and_trains_on_the_same_embeddings(smoke_model, smoke_cfg,
+                                                                          smoke_runs):
+    """GC-IDM's frozen encoder embeds every frame its samples read once: its batches carry rows,
+    not frames, and its losses are those of encoding each batch's frames."""
+    from harness.stages import open_dataset
+    from models.checkpoints import load_module
+    from models.gcidm import GCIDMModule
+    from models.train import data_module
+
+    lewm_run = smoke_model("tworoom", "lewm")
+    cfg = smoke_cfg("tworoom")
+    ds = open_dataset(cfg, smoke_runs, verify=False)
+    dm = data_module("gcidm", ds, model=cfg.model, section=cfg.gcidm, train=cfg.train, seed=0)
+    batch = dm.train_set.batch(np.arange(min(8, len(dm.train_set))))
+    assert not dm.frames and "frames" not in batch
+    lewm = load_module(lewm_run)
+    kwargs = dict(model=to_dict(cfg.model), gcidm=to_dict(cfg.gcidm), train=to_dict(cfg.train),
+                  resolution=ds.resolution, action_dim=ds.action_dim, total_steps=10)
+    mod = GCIDMModule.for_training(kwargs, trains_on=str(lewm_run), dm=dm)
+    read = np.unique(np.concatenate([dm.view.frame_rows(a).ravel()
+                                     for a in (dm.train_anchors, dm.val_anchors)]))
+    assert torch.isfinite(mod._table[read]).all()  # every frame a sample reads, embedded
+    with_frames = {**batch, "frames": torch.from_numpy(ds.pixels(batch["rows"].numpy()))}
+    looked_up = mod.losses(batch, torch.Generator().manual_seed(3))
+    encoded = mod.losses(with_frames, torch.Generator().manual_seed(3))
+    assert torch.allclose(looked_up["pred"], encoded["pred"], atol=1e-5)
+    assert torch.allclose(looked_up["total"], encoded["total"], atol=1e-6)
+    assert not torch.equal(mod.embed_batch(batch), torch.zeros_like(mod.embed_batch(batch)))
+    frames = torch.from_numpy(ds.pixels(batch["rows"][:1].numpy()))
+    assert torch.allclose(mod.embed_batch(batch)[:1], lewm.encode_emb(frames), atol=1e-5)
+    assert "_table" not in " ".join(mod.state_dict())  # in memory only, never in a checkpoint
