@@ -53,16 +53,20 @@ class EpisodeResult:
 
 def run_episodes(env_name: str, planner, starts: np.ndarray, goals: np.ndarray, *,
                  resolution: int, budget: int, goal_offset: int, num_envs: int,
-                 keep_frames: int = 0, progress=None, env_kwargs: dict | None = None
-                 ) -> list[EpisodeResult]:
+                 keep_frames: int = 0, progress=None, env_kwargs: dict | None = None,
+                 envs: list | None = None) -> list[EpisodeResult]:
     """Run one episode per (start state, goal state) pair, ``num_envs`` at a time; the envs are
-    built with ``env_kwargs`` (the dataset's rendering options)."""
+    built with ``env_kwargs`` (the dataset's rendering options), or are ``envs`` (the caller's,
+    left open: an evaluation builds them once for all its eval seeds, see :func:`make_envs`)."""
     fs, k = planner.frame_skip, planner.history
     # a planner that reads probe states (or nothing) gets no frames: none is drawn, except for
     # the episodes kept for the strip
     draws = getattr(planner, "source", "pixels") == "pixels"
-    envs = [make_env(env_name, resolution=resolution, **(env_kwargs or {}))
-            for _ in range(min(num_envs, len(starts)))]
+    owned = envs is None
+    if owned:
+        envs = make_envs(env_name, min(num_envs, len(starts)), resolution=resolution,
+                         env_kwargs=env_kwargs)
+    envs = envs[:min(len(envs), len(starts))]
     a_low, a_high = envs[0].action_space.low, envs[0].action_space.high
     noop = envs[0].noop_action()
     results: list[EpisodeResult] = []
@@ -158,12 +162,25 @@ def run_episodes(env_name: str, planner, starts: np.ndarray, goals: np.ndarray, 
                                          env.get_state().copy()))
         if progress:
             progress(len(results))
+    if owned:
+        close_envs(envs)
+    return results
+
+
+def make_envs(env_name: str, n: int, *, resolution: int, env_kwargs: dict | None = None
+              ) -> list:
+    """``n`` envs for :func:`run_episodes`. Building one costs about 2 s for Cube (OGBench
+    compiles its model) and 0.6 s for Reacher, so an evaluation builds its ``num_envs`` once and
+    resets them for every episode of every eval seed (a reset sets the whole simulator state)."""
+    return [make_env(env_name, resolution=resolution, **(env_kwargs or {})) for _ in range(n)]
+
+
+def close_envs(envs: list) -> None:
+    """Close ``envs`` and hand their memory back (:func:`release_memory`)."""
     for env in envs:
         env.close()
     envs.clear()  # the last references: collected now, not at the next cyclic collection
-    env = None  # noqa: F841
     release_memory()
-    return results
 
 
 def release_memory() -> None:

@@ -137,13 +137,7 @@ def evaluate(cfg: AnyConfig, method: str, seed: int, runs: Path) -> Path:
     holding ``episodes.parquet``. Each eval seed is written as it finishes (resumable)."""
     import pandas as pd
 
-    from harness.evaluate import (
-        failure_frames,
-        run_episodes,
-        sample_starts,
-        typical_failures,
-        write_strip,
-    )
+    from harness.evaluate import close_envs
     from models.checkpoints import load_module
     from models.devices import device_label, run_device
     from models.planners import reference_planner
@@ -185,59 +179,87 @@ def evaluate(cfg: AnyConfig, method: str, seed: int, runs: Path) -> Path:
         write_json(out / "config.json", {"method": method, "seed": seed,
                                          "config": cfg.model_dump(mode="json"), "eval_hash": h})
         prov = provenance(h, device_label(device), plugin_of(method, cfg.env))
-        parts = []
-        for es in ev.eval_seeds:
-            part = out / f"seed{es}.parquet"
-            done = read_part(part)  # damaged or unverifiable: evaluated again
-            if done is not None:
-                parts.append(done)
-                continue
-            planner = planner_for(es)
-            starts = sample_starts(ds, ev, es, episodes)
-            goals = starts + ev.goal_offset
-            first = es == ev.eval_seeds[0]
-            with Bar(f"eval {cfg.env} {method} s{seed} e{es}", len(starts)) as bar:
-                res = run_episodes(cfg.env, planner, ds.state[starts], ds.state[goals],
-                                   resolution=ds.resolution, env_kwargs=ds.env_kwargs,
-                                   budget=ev.budget,
-                                   goal_offset=ev.goal_offset, num_envs=ev.num_envs,
-                                   keep_frames=ev.strips if first else 0,
-                                   progress=lambda d: bar.update(d))
-            if first:
-                kept = [r for r in res if r.frames is not None]
-                write_strip(out / "strip.png", [r.frames for r in kept],
-                            [r.success for r in kept])
-                # typical failures: start, end and goal of failed episodes at evenly spaced
-                # quantiles of their final distance
-                picks = typical_failures(res, ev.strips)
-                if picks:
-                    write_strip(out / "failures.png", failure_frames(
-                        cfg.env, res, picks, ds.state[starts], ds.state[goals],
-                        resolution=ds.resolution, env_kwargs=ds.env_kwargs),
-                        [False] * len(picks))
-            df = pd.DataFrame({
-                "env": cfg.env, "method": method, "train_seed": seed, "eval_seed": es,
-                "episode": np.arange(len(res)), "start_row": starts,
-                "success": [r.success for r in res],
-                "steps_to_success": [r.steps_to_success for r in res],
-                "final_distance": [r.final_distance for r in res], "hard": [r.hard for r in res],
-                "wall_s": [r.wall_s for r in res], "plan_s": [r.plan_s for r in res],
-                "preset": cfg.preset, "h": cfg.plan.h,
-                "goal_offset": ev.goal_offset, "budget": ev.budget,
-                "start_split": ev.start_split,
-                # why an episode fails: each part of the success rule at the end and the start
-                **{f"err_{k}": [r.parts[k] for r in res] for k in (res[0].parts or {})},
-                **{f"err0_{k}": [r.parts0[k] for r in res] for k in (res[0].parts0 or {})},
-                **prov,
-                **({"external_policy": ev.policy, "plugin": module_package(ev.policy)}
-                   if method == EXTERNAL else {}),
-            })
-            write_part(df, part)
-            parts.append(df)
+        envs: list = []  # built once, at the first eval seed that runs
+        try:
+            parts = _eval_seeds(cfg, method, seed, out, ds, planner_for, episodes, prov, envs)
+        finally:
+            close_envs(envs)
         full = pd.concat(parts, ignore_index=True)
         finish_rows(out, "eval", full, [out / f"seed{es}.parquet" for es in ev.eval_seeds],
                     episodes=len(full), sr=float(full.success.mean()))
     return out
+
+
+def _eval_seeds(cfg: Config, method: str, seed: int, out: Path, ds, planner_for, episodes,
+                prov: dict, envs: list) -> list:
+    """The episodes of every eval seed of one cell, each seed's written as it finishes (a
+    seed already written is read back); ``envs`` is filled at the first seed that runs and
+    reused by the others."""
+    import pandas as pd
+
+    from harness.evaluate import (
+        failure_frames,
+        make_envs,
+        run_episodes,
+        sample_starts,
+        typical_failures,
+        write_strip,
+    )
+
+    ev = cfg.eval
+    parts = []
+    for es in ev.eval_seeds:
+        part = out / f"seed{es}.parquet"
+        done = read_part(part)  # damaged or unverifiable: evaluated again
+        if done is not None:
+            parts.append(done)
+            continue
+        if not envs:
+            envs += make_envs(cfg.env, min(ev.num_envs, ev.episodes),
+                              resolution=ds.resolution, env_kwargs=ds.env_kwargs)
+        planner = planner_for(es)
+        starts = sample_starts(ds, ev, es, episodes)
+        goals = starts + ev.goal_offset
+        first = es == ev.eval_seeds[0]
+        with Bar(f"eval {cfg.env} {method} s{seed} e{es}", len(starts)) as bar:
+            res = run_episodes(cfg.env, planner, ds.state[starts], ds.state[goals],
+                               resolution=ds.resolution, env_kwargs=ds.env_kwargs,
+                               budget=ev.budget,
+                               goal_offset=ev.goal_offset, num_envs=ev.num_envs,
+                               keep_frames=ev.strips if first else 0,
+                               progress=lambda d: bar.update(d), envs=envs)
+        if first:
+            kept = [r for r in res if r.frames is not None]
+            write_strip(out / "strip.png", [r.frames for r in kept],
+                        [r.success for r in kept])
+            # typical failures: start, end and goal of failed episodes at evenly spaced
+            # quantiles of their final distance
+            picks = typical_failures(res, ev.strips)
+            if picks:
+                write_strip(out / "failures.png", failure_frames(
+                    cfg.env, res, picks, ds.state[starts], ds.state[goals],
+                    resolution=ds.resolution, env_kwargs=ds.env_kwargs),
+                    [False] * len(picks))
+        df = pd.DataFrame({
+            "env": cfg.env, "method": method, "train_seed": seed, "eval_seed": es,
+            "episode": np.arange(len(res)), "start_row": starts,
+            "success": [r.success for r in res],
+            "steps_to_success": [r.steps_to_success for r in res],
+            "final_distance": [r.final_distance for r in res], "hard": [r.hard for r in res],
+            "wall_s": [r.wall_s for r in res], "plan_s": [r.plan_s for r in res],
+            "preset": cfg.preset, "h": cfg.plan.h,
+            "goal_offset": ev.goal_offset, "budget": ev.budget,
+            "start_split": ev.start_split,
+            # why an episode fails: each part of the success rule at the end and the start
+            **{f"err_{k}": [r.parts[k] for r in res] for k in (res[0].parts or {})},
+            **{f"err0_{k}": [r.parts0[k] for r in res] for k in (res[0].parts0 or {})},
+            **prov,
+            **({"external_policy": ev.policy, "plugin": module_package(ev.policy)}
+               if method == EXTERNAL else {}),
+        })
+        write_part(df, part)
+        parts.append(df)
+    return parts
 
 
 def _evaluate_libero(cfg: LiberoConfig, method: str, seed: int, runs: Path, out: Path) -> Path:

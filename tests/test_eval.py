@@ -235,3 +235,33 @@ def test_planning_time_is_the_planners_share_of_the_episode():
     assert all(0 <= r.plan_s <= r.wall_s for r in fast + slow)
     # one replan for a batch of 2: each episode's share is half the sleep
     assert all(r.plan_s >= 0.025 for r in slow) and all(r.plan_s < 0.025 for r in fast)
+
+
+def test_an_evaluation_builds_its_envs_once_for_all_eval_seeds(smoke_runs, smoke_cfg,
+                                                              smoke_dataset, monkeypatch):
+    """Cube's env costs about 2 s to build: an evaluation builds its ``num_envs`` once and
+    resets them for every eval seed, with the episodes of envs built afresh for each seed."""
+    import harness.evaluate as evaluate_mod
+    from harness.stages import evaluate, open_dataset
+    from models.planners import reference_planner
+
+    cfg = smoke_cfg("tworoom", "eval.eval_seeds=0,1,2", "eval.episodes=5", "eval.num_envs=2")
+    smoke_dataset("tworoom")
+    builds = []
+    real = evaluate_mod.make_env
+    monkeypatch.setattr(evaluate_mod, "make_env", lambda *a, **k: builds.append(1) or real(*a, **k))
+    out = evaluate(cfg, "random", 0, smoke_runs)
+    drawn = (out / "failures.png").exists()  # the typical failures, drawn by one env of its own
+    assert len(builds) == cfg.eval.num_envs + drawn  # not one set per eval seed
+    df = pd.read_parquet(out / "episodes.parquet")
+    ds = open_dataset(cfg, smoke_runs, verify=False)
+    for es in cfg.eval.eval_seeds:  # the same episodes as with fresh envs per seed
+        starts = sample_starts(ds, cfg.eval, es)
+        fresh = run_episodes(cfg.env, reference_planner("random", frame_skip=5, seed=es),
+                             ds.state[starts], ds.state[starts + cfg.eval.goal_offset],
+                             resolution=ds.resolution, budget=cfg.eval.budget,
+                             goal_offset=cfg.eval.goal_offset, num_envs=cfg.eval.num_envs,
+                             env_kwargs=ds.env_kwargs)
+        part = df[df.eval_seed == es]
+        assert part.final_distance.tolist() == pytest.approx([r.final_distance for r in fresh])
+        assert part.success.tolist() == [r.success for r in fresh]
