@@ -291,10 +291,12 @@ def _preset_sections(preset: str, env: str) -> dict[str, dict[str, Any]]:
         train = dict(max_steps=800, batch_size=64, val_every=200, precision="32-true",
                      lr=5e-4 if env != "reacher" else 3e-4)
         if env == "reacher":
-            # i.i.d. random torques give the IDM a weak signal: the state oracle reaches 40 %
-            # after 800 steps and 100 % after 3200 (docs/fidelity.md). Antialiased frames keep
-            # the 1-2 px arm visible at 64 px (a linear state probe: R^2 0.82 vs 0.78).
-            train.update(max_steps=3200)
+            # 800 steps as the other envs (until December 2026: 3200, half of the default
+            # table's compute). i.i.d. random torques give the IDM a weak signal: the state
+            # oracle reaches 40 % after 800 steps and 100 % after 1600, while RWM stays at the
+            # random floor from 400 to 3200 (`harness run scaling`, docs/fidelity.md).
+            # Antialiased frames keep the 1-2 px arm visible at 64 px (a linear state probe:
+            # R^2 0.82 vs 0.78).
             data.update(supersample=4)
         if env == "cube":
             # OGBench's arm meshes render at ~17 frames/s here: rendering only the frames that
