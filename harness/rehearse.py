@@ -154,6 +154,8 @@ class _StepTimer:
 
     def on_train_start(self, trainer, pl_module):
         self.train_start = time.perf_counter()
+        # frames embedded once before the first step (GC-IDM's frozen encoder), and their CPU
+        self.embedded = getattr(pl_module, "embedded", None)
 
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
         self.step_ends.append((time.perf_counter(), time.thread_time()))
@@ -241,6 +243,8 @@ def measured_job(kind: str, cfg_dict: dict, method: str, seed: int, runs: str) -
                    steps=len(ends), batch=cb.batch, frames=cb.frames,
                    val_s=sum(v[0] for v in cb.val), val_cpu=sum(v[1] for v in cb.val),
                    val_samples=sum(v[2] for v in cb.val))
+        if getattr(cb, "embedded", None):
+            out.update(embed_rows=cb.embedded["rows"], embed_cpu=cb.embedded["cpu_s"])
     write_json(Path(runs) / MEASURE_DIR / f"{folder.name}.json", out)
     return wall
 
@@ -386,8 +390,13 @@ def predict_job(full, meas: dict[int, dict], *, cpu_cores: int, bench: dict | No
         final_n = min(t.final_val_batches * bs, n_val) if t.final_val_batches else n_val
         val_n = (steps // val_every) * min(t.val_batches * bs, n_val) + final_n
         # setup, the first step (loader start-up, warm-up), checkpoints: once per training
-        fixed = statistics.median(max(0.0, x["cpu_s"] - sum(x["step_cpu"]) - x["val_cpu"])
+        fixed = statistics.median(max(0.0, x["cpu_s"] - sum(x["step_cpu"]) - x["val_cpu"]
+                                      - x.get("embed_cpu", 0.0))
                                   + x["children_cpu_s"] / max(1, cpu_cores) for x in ms)
+        # frames embedded once before the first step (GC-IDM): per frame, over the full data
+        embed_rows = m.get("embed_rows", 0) / meas_episodes(m) * c.data.episodes * (
+            1 - t.heldout_frac)
+        embed_cpu = m.get("embed_cpu", 0.0) / max(1, m.get("embed_rows", 0)) * embed_rows
         mem_pts = [(x["batch"], x["peak_rss"]) for x in ms]
         if len(mem_pts) > 1:
             m0, m1 = _fit(mem_pts)
@@ -409,10 +418,13 @@ def predict_job(full, meas: dict[int, dict], *, cpu_cores: int, bench: dict | No
             gpu_mem = m1 * bs + m.get("ckpt", 0)
         gpu_val = gpu_step / bs / 3 if (bench is not None or frames) else val_rate / a[
             "state_train_speedup"]
+        # embedding frames is a forward pass: a third of a training image's cost (validation's)
+        gpu_embed = embed_rows / a["train_images_s"] / 3
         out.update(unit=f"{step_s:.2f} s / step of {bs} ({step_s / bs * 1e3:.0f} ms/sample)",
                    count=f"{steps:,} steps x {bs}", units=steps,
-                   cpu_s=fixed + steps * step_s + val_n * val_rate,
-                   gpu_s=fixed + steps * gpu_step + val_n * gpu_val,
+                   cpu_s=fixed + steps * step_s + val_n * val_rate + embed_cpu,
+                   gpu_s=fixed + steps * gpu_step + val_n * gpu_val + gpu_embed,
+                   embed_s=embed_cpu,
                    fixed_s=fixed, peak=peak, gpu_mem=gpu_mem, disk=m["disk"], source=src,
                    samples=int(n_train))
         return out

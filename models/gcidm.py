@@ -165,6 +165,9 @@ class GCIDMModule(GoalIDMBase):
         reads (its training and validation segments), ``chunk`` frames at a time; training and
         validation then look the embeddings up by row (:meth:`embed_batch`). Returns the number
         of rows embedded."""
+        import time
+
+        t0 = time.thread_time()
         view = dm.view
         rows = np.unique(np.concatenate([view.frame_rows(a).ravel()
                                          for a in (dm.train_anchors, dm.val_anchors)]))
@@ -175,6 +178,8 @@ class GCIDMModule(GoalIDMBase):
             frames = torch.from_numpy(dm.ds.pixels(part)).to(device)
             table[torch.from_numpy(part)] = self.encode(frames).cpu()
         self._table = table
+        self.embedded = {"rows": len(rows), "cpu_s": time.thread_time() - t0}
+        """What the embedding cost (the rehearsal scales it to the full dataset)."""
         return len(rows)
 
     def embed_batch(self, batch: dict) -> torch.Tensor:

@@ -82,6 +82,14 @@ def test_training_fits_step_cost_and_memory_over_the_batch():
     assert q["gpu_mem"] == pytest.approx(9.5 * 2**30) and q["source"].startswith("bench")
     twice = predict_job(_job("train", ["train.epochs=20"]), meas, cpu_cores=2)
     assert twice["units"] == 2 * steps
+    # frames embedded once before the first step (GC-IDM): 400 of the 2 episodes in 3 s of
+    # the setup's CPU, so 400,000 for 2000 episodes in 3000 s, outside the fixed cost
+    emb = {b: {**x, "embed_rows": 400, "embed_cpu": 3.0} for b, x in meas.items()}
+    e = predict_job(_job("train"), emb, cpu_cores=2)
+    assert e["fixed_s"] == pytest.approx(p["fixed_s"] - 3.0)
+    assert e["embed_s"] == pytest.approx(3000.0) and p["embed_s"] == 0
+    assert e["cpu_s"] == pytest.approx(p["cpu_s"] - 3.0 + 3000.0)
+    assert e["gpu_s"] == pytest.approx(p["gpu_s"] - 3.0 + 400_000 / 6000 / 3)
 
 
 def test_evaluation_scales_with_episodes_and_seeds():
