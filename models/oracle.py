@@ -75,8 +75,13 @@ class OracleModule(WorldModelModule):
                           lambda_enc=c.lambda_enc, lambda_consist=c.lambda_consist,
                           lengths=segment_lengths(c, len(z), z.device))
 
+    def losses(self, batch):
+        """The training losses (as every module's ``losses``: ``harness bench train`` steps
+        them in its plain loop)."""
+        return self._losses(batch, train=True)
+
     def training_step(self, batch, batch_idx):
-        out = self._losses(batch, train=True)
+        out = self.losses(batch)
         self._check_finite(out.total)
         self.log_dict({"train/loss": out.total, "train/l_int": out.int, "train/l_enc": out.enc,
                        "train/l_consist": out.consist}, on_step=True)

@@ -164,17 +164,19 @@ def test_bench_gpu_on_the_cpu_at_the_smoke_size(tmp_path):
 
 
 @pytest.mark.slow  # two spawned trainings: .ci/run runs this file with -m ''
-def test_bench_train_measures_any_method_trained_from_scratch(tmp_path, capsys):
-    """``harness bench train --method lewm``: LeWM's own module and losses, through both loops
-    (its losses are a dict, RWM's a dataclass), with the method named in the table."""
+@pytest.mark.parametrize("method", ["lewm", "oracle"])
+def test_bench_train_measures_any_method_trained_from_scratch(method, tmp_path, capsys):
+    """``harness bench train --method lewm|oracle``: the method's own module and losses,
+    through both loops (LeWM's losses are a dict, RWM's and the oracle's a dataclass; the oracle
+    reads no frames), with the method named in the table."""
     from harness.bench import bench_train
     from harness.config import make_config
 
-    rows = bench_train(make_config("smoke", "tworoom"), steps=2, runs=tmp_path, method="lewm")
+    rows = bench_train(make_config("smoke", "tworoom"), steps=2, runs=tmp_path, method=method)
     assert [r["mode"] for r in rows] == ["plain", "lightning"]
     assert all(r["step_s"] > 0 and r["anon_main_mb"] > 0 for r in rows)
     out = capsys.readouterr().out
-    assert "lewm training throughput (tworoom, smoke" in out
+    assert f"{method} training throughput (tworoom, smoke" in out
     assert rows[0]["gflop_step"] > 0 and rows[0]["gemm_gflops"] > 0 and "GFLOP per step" in out
 
 
