@@ -305,8 +305,9 @@ def _preset_sections(preset: str, env: str) -> dict[str, dict[str, Any]]:
         return {
             "data": data,
             "train": train,
-            # One training seed keeps the default table1 (3 methods x 4 envs) under an hour on
-            # 2 cores; add seeds with --set eval.train_seeds=0,42,3072 for mean +- std.
+            # One training seed keeps the default table1 (3 methods x 4 envs) about an hour on
+            # 2 cores (61 min measured); add seeds with --set eval.train_seeds=0,42,3072 for
+            # mean +- std.
             "eval": dict(episodes=30, eval_seeds=(0, 1, 42), train_seeds=(0,), num_envs=10),
             # CEM 300 x 10 (LeWM's lighter setting) keeps a LeWM evaluation within minutes on
             # 2 cores; 300 x 30 costs ~3x more. The paper preset keeps 300 x 30.

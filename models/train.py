@@ -212,7 +212,8 @@ def data_module(method: str, ds, *, model: ModelConfig, section: Section, train:
     args = dict(frame_skip=model.frame_skip, segment=section.segment, history=model.history,
                 batch_size=t.batch_size, val_frac=t.val_frac, seed=seed,
                 num_workers=t.num_workers, heldout_frac=t.heldout_frac, rank=rank, world=world,
-                frames=reads_frames(method, model) and not module_class(method).embeds_once,
+                frames=reads_frames(method, model)
+                and not getattr(module_class(method), "embeds_once", False),
                 val_batches=t.val_batches,
                 final_val_batches=t.final_val_batches)
     return load(method_spec(method).data)(ds, **{**args, **kw})
