@@ -18,6 +18,7 @@ from typing import Annotated
 import typer
 from typer.core import TyperGroup
 
+from envs import BUILTIN_ENVS
 from harness.config import (
     DEFAULT_PRESET,
     LIBERO_ENV,
@@ -28,6 +29,7 @@ from harness.config import (
     make_config,
 )
 from harness.logs import quiet_libraries
+from models.methods import BUILTIN_METHODS, LIBERO_METHODS, LIBERO_REFERENCES, REFERENCES
 
 
 class OneLineErrors(TyperGroup):
@@ -115,9 +117,12 @@ RunsOpt = Annotated[Path | None, typer.Option("--runs", help="Root of all artifa
 PresetOpt = Annotated[str, typer.Option("--preset", help=f"One of {', '.join(PRESETS)}.")]
 SetOpt = Annotated[list[str] | None, typer.Option("--set", help="Override, e.g. "
                                                   "--set train.lr=1e-3 (repeatable).")]
-EnvOpt = Annotated[str, typer.Option("--env", help="pusht, tworoom, cube or reacher.")]
-MethodOpt = Annotated[str, typer.Option("--method", help="rwm, lewm or gcidm (eval also: "
-                                        "random, noop).")]
+EnvOpt = Annotated[str, typer.Option("--env", help=f"{', '.join(BUILTIN_ENVS)} or {LIBERO_ENV} "
+                                      "(Table 2).")]
+MethodOpt = Annotated[str, typer.Option(
+    "--method", help=f"{', '.join(BUILTIN_METHODS)} (eval also: {', '.join(REFERENCES)}); "
+                     f"on {LIBERO_ENV}: {', '.join(LIBERO_METHODS)} (eval also: "
+                     f"{', '.join(LIBERO_REFERENCES)}).")]
 EnvsOpt = Annotated[list[str] | None, typer.Option("--env", help="Restrict to these envs "
                                                    "(repeatable).")]
 

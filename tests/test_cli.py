@@ -71,6 +71,22 @@ def test_config_shows_every_section_and_its_meaning():
         assert word in out, word
 
 
+@pytest.mark.parametrize("command", ["collect", "train", "eval"])
+def test_help_names_every_env_and_method_it_takes(command):
+    """--env and --method list the registries, Table 2's env and rows included (the help said
+    "pusht, tworoom, cube or reacher" and "rwm, lewm or gcidm" while libero_goal, the oracles
+    and bc_libero were accepted)."""
+    from envs import BUILTIN_ENVS
+    from models.methods import LIBERO_METHODS, METHODS
+
+    out = " ".join(_ok(harness(command, "--help")).replace("│", " ").split())
+    for name in (*BUILTIN_ENVS, "libero_goal"):
+        assert name in out, name
+    if command != "collect":
+        for name in (*METHODS, *LIBERO_METHODS, "scripted"):
+            assert name in out, name
+
+
 @pytest.mark.parametrize("args,needle", [
     (["collect", "--env", "mars"], "unknown env 'mars'"),
     (["collect", "--env", "tworoom", "--preset", "huge"], "unknown preset 'huge'"),
