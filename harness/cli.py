@@ -290,7 +290,7 @@ def methods_cmd():
     """List the methods: the built-in ones, Table 2's and the plug-ins' (with their package);
     exit code 2 when a plug-in failed to load (its line says why)."""
     from envs.plugins import ERRORS
-    from models.methods import LIBERO_METHODS, LIBERO_REFERENCES, METHODS, REFERENCES
+    from models.methods import METHODS
 
     for m in METHODS.values():
         where = f"plug-in {m.package}" if m.package else "built-in"
