@@ -35,11 +35,6 @@ from models.devices import device_label, run_device
 from models.libero import LiberoPolicy
 from models.methods import LIBERO_METHODS
 
-NOT_COMPARABLE = ("scripted demonstrations, reduced evaluation: not comparable to the "
-                  "published numbers")
-"""The label of every Table 2 produced here while the data are scripted (not LIBERO's human
-demonstrations) and the evaluation is reduced."""
-
 
 def init_states(cfg: LiberoConfig, task: int, eval_seed: int) -> np.ndarray:
     """The init-state numbers of one (task, eval seed): drawn from those the demonstrations did
